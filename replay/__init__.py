@@ -1,0 +1,1 @@
+"""replay: log readers and writers, stream alignment, the session pipeline, the simulator and the CLI."""
