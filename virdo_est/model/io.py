@@ -1,0 +1,247 @@
+"""Model files: one ``.safetensors`` file holding the weights, the JSON config and the object table.
+
+Layout. Tensors: the model's ``state_dict`` (float32, or float16 when saved with ``dtype=torch.float16``;
+loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32 normalised frame and
+``objects.<i>.mesh_faces`` (F, 3) int32. Metadata (all strings): ``format`` = ``virdo-est-model``,
+``format_version`` = :data:`FORMAT_VERSION`, ``config`` (ModelConfig JSON), ``objects`` (JSON list of
+``{"name", "center_m", "scale_m"}``) and ``user`` (JSON of the caller's ``metadata``).
+
+Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
+is built, and every problem raises :class:`ModelFileError` with one line naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import tempfile
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from virdo_est.errors import ConfigError, ModelFileError
+from virdo_est.model.config import ModelConfig
+from virdo_est.model.virdo import ObjectInfo, VirdoModel
+
+FORMAT = "virdo-est-model"
+FORMAT_VERSION = 1
+DEFAULT_MODEL_NAME = "default_model.safetensors"
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+def default_model_path() -> Path:
+    """Where the default model ships: ``virdo_est/assets/default_model.safetensors`` in the package."""
+    return Path(str(resources.files("virdo_est") / "assets" / DEFAULT_MODEL_NAME))
+
+
+def save_model(
+    model: VirdoModel,
+    path: str | os.PathLike[str],
+    *,
+    metadata: dict[str, Any] | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Path:
+    """Write ``model`` to ``path`` atomically (temp file in the same folder, then ``os.replace``).
+
+    metadata: JSON-serialisable extras (training config, figures) stored under ``user``; dtype: storage
+    precision of the floating-point weights (float32 or float16). Returns the path written.
+    """
+    if dtype not in (torch.float32, torch.float16, torch.bfloat16):
+        raise ConfigError(f"save_model: dtype must be float32, float16 or bfloat16, got {dtype}")
+    path = Path(path)
+    tensors: dict[str, torch.Tensor] = {}
+    for name, value in model.state_dict().items():
+        t = value.detach().cpu()
+        if t.is_floating_point():
+            t = t.to(dtype)
+        tensors[name] = t.contiguous().clone()
+    table = []
+    for i, obj in enumerate(model.objects):
+        verts = np.ascontiguousarray(obj.mesh_vertices, np.float32)
+        tensors[f"objects.{i}.mesh_vertices"] = torch.from_numpy(verts.copy())
+        faces = np.ascontiguousarray(obj.mesh_faces, np.int32)
+        tensors[f"objects.{i}.mesh_faces"] = torch.from_numpy(faces.copy())
+        table.append({"name": obj.name, "center_m": [float(v) for v in obj.center_m], "scale_m": obj.scale_m})
+    try:
+        user = json.dumps(metadata or {}, sort_keys=True)
+    except TypeError as exc:
+        raise ConfigError(f"save_model: metadata is not JSON-serialisable ({exc})") from None
+    meta = {
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "config": model.config.to_json(),
+        "objects": json.dumps(table),
+        "user": user,
+        "storage_dtype": str(dtype).removeprefix("torch."),
+    }
+    blob = st_save(tensors, metadata=meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_model_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The decoded metadata of a model file (format, version, config, objects, user); loads no weights."""
+    path = Path(path)
+    data = _read_bytes(path)
+    header = _parse_header(path, data)
+    meta = _check_meta(path, header)
+    return {
+        "format": meta["format"],
+        "format_version": int(meta["format_version"]),
+        "config": _json(path, meta, "config"),
+        "objects": _json(path, meta, "objects"),
+        "user": _json(path, meta, "user") if "user" in meta else {},
+    }
+
+
+def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
+    """Load a model file; ``None`` or ``"default"`` loads the default model shipped in the package.
+
+    Returns a float32 :class:`VirdoModel` in eval mode. Every bad file (missing, not safetensors, a pickle,
+    truncated, corrupt, another format version, mismatched tensors) raises ModelFileError naming the file.
+    """
+    if path is None or str(path) == "default":
+        path = default_model_path()
+        if not path.is_file():
+            raise ModelFileError(f"the default model is not installed (expected {path}); train one with "
+                                 "'virdo-est train' or pass a model file")
+    path = Path(path)
+    data = _read_bytes(path)
+    header = _parse_header(path, data)
+    meta = _check_meta(path, header)
+    try:
+        config = ModelConfig.from_dict(_json(path, meta, "config"))
+    except ConfigError as exc:
+        raise ModelFileError(f"{path}: bad model config in metadata ({exc})") from None
+    table = _json(path, meta, "objects")
+    if not isinstance(table, list) or not table:
+        raise ModelFileError(f"{path}: the object table in the metadata is empty or not a list")
+    try:
+        tensors = st_load(data)
+    except Exception as exc:  # the safetensors parser's own errors
+        raise ModelFileError(f"{path}: corrupt safetensors data ({_one_line(exc)})") from None
+    objects = []
+    for i, entry in enumerate(table):
+        try:
+            verts = tensors.pop(f"objects.{i}.mesh_vertices").float().numpy()
+            faces = tensors.pop(f"objects.{i}.mesh_faces").numpy()
+            objects.append(ObjectInfo(
+                name=str(entry["name"]), center_m=np.asarray(entry["center_m"], dtype=np.float64),
+                scale_m=float(entry["scale_m"]), mesh_vertices=verts, mesh_faces=faces,
+            ))
+        except KeyError as exc:
+            raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None
+        except (ConfigError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{path}: bad object {i} in the object table ({_one_line(exc)})") from None
+    try:
+        model = VirdoModel(config, objects)
+    except ConfigError as exc:
+        raise ModelFileError(f"{path}: {exc}") from None
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing:
+        raise ModelFileError(f"{path}: missing tensor {missing[0]!r} ({len(missing)} missing)")
+    if unexpected:
+        raise ModelFileError(f"{path}: unexpected tensor {unexpected[0]!r} ({len(unexpected)} unexpected)")
+    for name, ref in expected.items():
+        if tuple(tensors[name].shape) != tuple(ref.shape):
+            raise ModelFileError(
+                f"{path}: tensor {name!r} has shape {tuple(tensors[name].shape)}, the config needs "
+                f"{tuple(ref.shape)}"
+            )
+        t = tensors[name]
+        tensors[name] = t.to(ref.dtype) if t.is_floating_point() else t
+        if t.is_floating_point() and not bool(torch.isfinite(tensors[name]).all()):
+            raise ModelFileError(f"{path}: tensor {name!r} holds NaN or infinite values")
+    model.load_state_dict(tensors)
+    model.eval()
+    return model
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise ModelFileError(f"{path}: no such model file") from None
+    except IsADirectoryError:
+        raise ModelFileError(f"{path}: is a directory, not a model file") from None
+    except OSError as exc:
+        raise ModelFileError(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def _parse_header(path: Path, data: bytes) -> dict[str, Any]:
+    if data[:1] == b"\x80" or data[:2] == b"PK":
+        kind = "a zip archive (torch.save)" if data[:2] == b"PK" else "a Python pickle"
+        raise ModelFileError(f"{path}: is {kind}, not a safetensors model file; refusing to load it "
+                             "(pickles can run code)")
+    if len(data) < 8:
+        raise ModelFileError(f"{path}: truncated or empty ({len(data)} bytes), not a safetensors model file")
+    (n,) = struct.unpack("<Q", data[:8])
+    if n > _MAX_HEADER:
+        raise ModelFileError(f"{path}: not a safetensors model file (header length {n} is implausible)")
+    if 8 + n > len(data):
+        raise ModelFileError(f"{path}: truncated (header needs {8 + n} bytes, file has {len(data)})")
+    try:
+        header = json.loads(data[8 : 8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ModelFileError(f"{path}: not a safetensors model file (its header is not JSON)") from None
+    if not isinstance(header, dict):
+        raise ModelFileError(f"{path}: not a safetensors model file (its header is not a JSON object)")
+    end = 0
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            end = max(end, int(info["data_offsets"][1]))
+        except (KeyError, TypeError, IndexError, ValueError):
+            raise ModelFileError(f"{path}: corrupt safetensors header (entry {name!r})") from None
+    if 8 + n + end > len(data):
+        raise ModelFileError(
+            f"{path}: truncated (tensor data needs {8 + n + end} bytes, file has {len(data)})"
+        )
+    return header
+
+
+def _check_meta(path: Path, header: dict[str, Any]) -> dict[str, str]:
+    meta = header.get("__metadata__")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelFileError(f"{path}: a safetensors file but not a virdo-est model (metadata format is "
+                             f"{(meta or {}).get('format')!r}, expected {FORMAT!r})")
+    version = meta.get("format_version")
+    if version != str(FORMAT_VERSION):
+        raise ModelFileError(
+            f"{path}: model format version {version!r} is not supported (this virdo-est reads version "
+            f"{FORMAT_VERSION})"
+        )
+    for key in ("config", "objects"):
+        if key not in meta:
+            raise ModelFileError(f"{path}: metadata lacks {key!r}")
+    return meta
+
+
+def _json(path: Path, meta: dict[str, str], key: str) -> Any:
+    try:
+        return json.loads(meta[key])
+    except (KeyError, json.JSONDecodeError):
+        raise ModelFileError(f"{path}: metadata {key!r} is missing or not JSON") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__

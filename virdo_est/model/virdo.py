@@ -1,0 +1,312 @@
+"""The VIRDO model: object module O, force module F and deformation module D (Wi et al., ICRA 2022).
+
+Everything here works in the *normalised object frame* (``x_norm = (x_m - center_m) / scale_m``), float32,
+batched over B scenes and N points:
+
+* θ_o = Ψ_o(α_i): the object hypo-network O(x) = SDF of the nominal shape (negative inside).
+* c = ReLU(fc1(PointNet(Q))): the contact feature (k);
+  z = fc2([c ; (u - u_mean) / u_std]): the force code (m).
+* θ_d = Ψ_d([z ; α_i]): the deformation hypo-network D(x) ∈ R³; the deformed SDF is s(x) = O(x + D(x)).
+
+Structure for latent inference (the estimator optimises c with α and u known): z is affine in c and Ψ_d's
+first layers are affine, so θ_d(c) is piecewise affine. :meth:`VirdoModel.deform_params_from_contact` gives
+θ_d as a differentiable function of c, :meth:`VirdoModel.deform_params_jacobian` its exact Jacobian along the
+k directions (tangent HypoParams), and :meth:`VirdoModel.sdf_deformed_jacobian` the exact (B, N, k) Jacobian
+of s(x) with respect to c in k forward-mode passes (no autograd graph needed).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from virdo_est.errors import ConfigError
+from virdo_est.model.config import ModelConfig
+from virdo_est.model.hyper import HyperNetwork, HypoParams, hypo_forward, hypo_forward_tangent, layer_shapes
+from virdo_est.model.pointnet import PointNet
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """One object of the model's object table.
+
+    name: unique name; center_m (3,) float64 metres, object frame; scale_m: float metres (normalised =
+    (x_m - center_m) / scale_m); mesh_vertices (V, 3) float32 normalised frame, nominal shape;
+    mesh_faces (F, 3) int32.
+    """
+
+    name: str
+    center_m: np.ndarray
+    scale_m: float
+    mesh_vertices: np.ndarray
+    mesh_faces: np.ndarray
+
+    def __post_init__(self) -> None:
+        center = np.asarray(self.center_m, dtype=np.float64)
+        verts = np.asarray(self.mesh_vertices, dtype=np.float32)
+        faces = np.asarray(self.mesh_faces)
+        if not self.name:
+            raise ConfigError("object table: an object has an empty name")
+        if center.shape != (3,):
+            raise ConfigError(f"object {self.name!r}: center_m must be (3,), got {center.shape}")
+        if not (np.isfinite(self.scale_m) and float(self.scale_m) > 0):
+            raise ConfigError(f"object {self.name!r}: scale_m must be positive, got {self.scale_m!r}")
+        if verts.ndim != 2 or verts.shape[1] != 3:
+            raise ConfigError(f"object {self.name!r}: mesh_vertices must be (V, 3), got {verts.shape}")
+        if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+            raise ConfigError(f"object {self.name!r}: mesh_faces must be integer (F, 3), got {faces.dtype} "
+                              f"{faces.shape}")
+        if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+            raise ConfigError(f"object {self.name!r}: mesh_faces index outside the {len(verts)} vertices")
+        object.__setattr__(self, "center_m", center)
+        object.__setattr__(self, "scale_m", float(self.scale_m))
+        object.__setattr__(self, "mesh_vertices", verts)
+        object.__setattr__(self, "mesh_faces", faces.astype(np.int32))
+
+    def to_normalised(self, points_m: np.ndarray) -> np.ndarray:
+        """(…, 3) metres, object frame → normalised frame, float32."""
+        return ((np.asarray(points_m, dtype=np.float64) - self.center_m) / self.scale_m).astype(np.float32)
+
+    def to_metres(self, points_norm: np.ndarray) -> np.ndarray:
+        """(…, 3) normalised frame → metres, object frame, float64."""
+        return np.asarray(points_norm, dtype=np.float64) * self.scale_m + self.center_m
+
+
+@dataclass(frozen=True)
+class ConvergenceReport:
+    """Result of :meth:`VirdoModel.deformed_positions`.
+
+    converged: every point's residual ‖x + D(x) − p‖ ≤ tol (normalised units); iterations: Newton iterations
+    run; max_residual / mean_residual: over all points at the end; num_failed: points above tol.
+    """
+
+    converged: bool
+    iterations: int
+    max_residual: float
+    mean_residual: float
+    num_failed: int
+    tol: float
+
+
+class ForceModule(nn.Module):
+    """F: PointNet(Q) → fc1 → ReLU → c (k); fc2([c ; u_normalised]) → z (m)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.pointnet = PointNet(config.pointnet)
+        self.fc1 = nn.Linear(self.pointnet.out_dim, config.contact_dim)
+        self.fc2 = nn.Linear(config.contact_dim + 3, config.force_code_dim)
+
+
+class VirdoModel(nn.Module):
+    """The VIRDO networks for a table of objects (see the module docstring for the maths).
+
+    Buffers ``u_mean`` (3,) and ``u_std`` (3,) (newtons, object frame) normalise the reaction force; set them
+    from the training set with :meth:`set_force_statistics`.
+    """
+
+    def __init__(self, config: ModelConfig, objects: list[ObjectInfo]) -> None:
+        super().__init__()
+        if not objects:
+            raise ConfigError("a VirdoModel needs at least one object")
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"object names must be unique, got {names}")
+        self.config = config
+        self.objects: list[ObjectInfo] = list(objects)
+        l, m = config.object_code_dim, config.force_code_dim
+        self.object_codes = nn.Embedding(len(objects), l)
+        nn.init.normal_(self.object_codes.weight, mean=0.0, std=config.object_code_std)
+        on, dn = config.object_net, config.deform_net
+        self.object_shapes = layer_shapes(3, 1, on.hidden, on.hidden_layers)
+        self.deform_shapes = layer_shapes(3, 3, dn.hidden, dn.hidden_layers)
+        self.object_hyper = HyperNetwork(
+            l, self.object_shapes, hidden=config.object_hyper.hidden,
+            last_layer_scale=config.object_hyper.last_layer_scale,
+        )
+        self.deform_hyper = HyperNetwork(
+            m + l, self.deform_shapes, hidden=config.deform_hyper.hidden,
+            last_layer_scale=config.deform_hyper.last_layer_scale,
+        )
+        self.force: ForceModule = ForceModule(config)
+        self.u_mean: Tensor
+        self.u_std: Tensor
+        self.register_buffer("u_mean", torch.zeros(3))
+        self.register_buffer("u_std", torch.ones(3))
+
+    # ------------------------------------------------------------------ object table
+    @property
+    def object_names(self) -> list[str]:
+        return [o.name for o in self.objects]
+
+    def object_index(self, name: str) -> int:
+        """Index of the object called ``name``; ConfigError listing the known names otherwise."""
+        for i, o in enumerate(self.objects):
+            if o.name == name:
+                return i
+        raise ConfigError(f"unknown object {name!r}; the model knows {', '.join(self.object_names)}")
+
+    def _obj_tensor(self, obj_idx: Tensor | int | list[int], batch: int | None = None) -> Tensor:
+        device = self.object_codes.weight.device
+        idx = torch.as_tensor(obj_idx, dtype=torch.long, device=device).reshape(-1)
+        if batch is not None and idx.numel() == 1 and batch > 1:
+            idx = idx.expand(batch)
+        if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= len(self.objects)):
+            raise ConfigError(f"object index out of range 0..{len(self.objects) - 1}: {idx.tolist()}")
+        return idx
+
+    # ------------------------------------------------------------------ object module
+    def object_params(self, obj_idx: Tensor | int | list[int]) -> HypoParams:
+        """θ_o = Ψ_o(α) for obj_idx (B,) long → HypoParams of O for B scenes."""
+        return self.object_hyper(self.object_codes(self._obj_tensor(obj_idx)))
+
+    def sdf_nominal(self, x: Tensor, theta_o: HypoParams) -> Tensor:
+        """O(x): x (B, N, 3) normalised → SDF (B, N), normalised units, negative inside."""
+        _check_points(x, theta_o.batch_size)
+        return hypo_forward(x, theta_o).squeeze(-1)
+
+    # ------------------------------------------------------------------ force module
+    def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:
+        """c = ReLU(fc1(PointNet(Q))): Q (B, Mc, 3) normalised, mask (B, Mc) bool or None → (B, k) ≥ 0."""
+        return torch.relu(self.force.fc1(self.force.pointnet(Q, mask)))
+
+    def normalise_force(self, u_N: Tensor) -> Tensor:
+        """(u − u_mean) / u_std: u_N (B, 3) newtons, object frame (fixture reaction) → (B, 3) unitless."""
+        return (u_N - self.u_mean) / self.u_std
+
+    def force_code(self, c: Tensor, u_N: Tensor) -> Tensor:
+        """z = fc2([c ; u_normalised]): c (B, k), u_N (B, 3) newtons → z (B, m)."""
+        if c.dim() != 2 or c.shape[1] != self.config.contact_dim:
+            raise ValueError(f"c must be (B, {self.config.contact_dim}), got {tuple(c.shape)}")
+        if u_N.shape != (c.shape[0], 3):
+            raise ValueError(f"force u must be (B, 3) = ({c.shape[0]}, 3), got {tuple(u_N.shape)}")
+        return self.force.fc2(torch.cat([c, self.normalise_force(u_N.to(c.dtype))], dim=1))
+
+    def force_code_jacobian(self) -> Tensor:
+        """dz/dc (m, k): constant, since z is affine in c (the first k columns of fc2's weight)."""
+        return self.force.fc2.weight[:, : self.config.contact_dim]
+
+    @torch.no_grad()
+    def set_force_statistics(self, u_N: Tensor | np.ndarray, *, min_std: float = 1e-3) -> None:
+        """Set u_mean, u_std from training reactions u_N (n, 3) newtons (std floored at ``min_std`` N)."""
+        u = torch.as_tensor(np.asarray(u_N, dtype=np.float64)).reshape(-1, 3)
+        if u.shape[0] == 0 or not torch.isfinite(u).all():
+            raise ConfigError("force statistics need at least one finite reaction force")
+        self.u_mean.copy_(u.mean(0).float())
+        std = u.std(0, unbiased=False) if u.shape[0] > 1 else torch.ones(3, dtype=u.dtype)
+        self.u_std.copy_(std.clamp_min(min_std).float())
+
+    # ------------------------------------------------------------------ deformation module
+    def deform_params(self, z: Tensor, obj_idx: Tensor | int | list[int]) -> HypoParams:
+        """θ_d = Ψ_d([z ; α]): z (B, m), obj_idx (B,) (or one index for all) → HypoParams of D."""
+        idx = self._obj_tensor(obj_idx, z.shape[0])
+        return self.deform_hyper(torch.cat([z, self.object_codes(idx)], dim=1))
+
+    def deform_params_from_contact(
+        self, c: Tensor, u_N: Tensor, obj_idx: Tensor | int | list[int]
+    ) -> HypoParams:
+        """θ_d as a (differentiable) function of the contact feature: c (B, k), u_N (B, 3) newtons."""
+        return self.deform_params(self.force_code(c, u_N), obj_idx)
+
+    def deform_params_jacobian(
+        self, c: Tensor, u_N: Tensor, obj_idx: Tensor | int | list[int]
+    ) -> tuple[HypoParams, HypoParams]:
+        """θ_d(c) and its exact Jacobian: tangent HypoParams with tensors (k, B, …), entry j = ∂θ_d/∂c_j.
+
+        Exact because z is affine in c and each per-tensor hyper MLP has a single ReLU.
+        """
+        z = self.force_code(c, u_N)
+        idx = self._obj_tensor(obj_idx, z.shape[0])
+        code = torch.cat([z, self.object_codes(idx)], dim=1)
+        k, B = self.config.contact_dim, c.shape[0]
+        dz = self.force_code_jacobian().t()  # (k, m)
+        dcode = torch.zeros((k, B, code.shape[1]), dtype=code.dtype, device=code.device)
+        dcode[:, :, : z.shape[1]] = dz.unsqueeze(1)
+        return self.deform_hyper.forward_with_tangents(code, dcode)
+
+    def deformation(self, x: Tensor, theta_d: HypoParams) -> Tensor:
+        """D(x): x (B, N, 3) normalised (deformed space) → displacement (B, N, 3) to the nominal space."""
+        _check_points(x, theta_d.batch_size)
+        return hypo_forward(x, theta_d)
+
+    def sdf_deformed(self, x: Tensor, theta_o: HypoParams, theta_d: HypoParams) -> Tensor:
+        """s(x) = O(x + D(x)): x (B, N, 3) normalised → SDF of the deformed shape (B, N)."""
+        return self.sdf_nominal(x + self.deformation(x, theta_d), theta_o)
+
+    def sdf_deformed_jacobian(
+        self, x: Tensor, theta_o: HypoParams, c: Tensor, u_N: Tensor, obj_idx: Tensor | int | list[int]
+    ) -> tuple[Tensor, Tensor]:
+        """s(x; c) and its exact Jacobian ∂s/∂c: x (B, N, 3), c (B, k), u_N (B, 3) → ((B, N), (B, N, k)).
+
+        k forward-mode passes through D and O (no autograd graph); meant for Gauss–Newton over c.
+        """
+        theta_d, dtheta = self.deform_params_jacobian(c, u_N, obj_idx)
+        _check_points(x, theta_d.batch_size)
+        d, dd = hypo_forward_tangent(x, theta_d, dparams=dtheta)
+        s, ds = hypo_forward_tangent(x + d, theta_o, dx=dd)
+        return s.squeeze(-1), ds.squeeze(-1).permute(1, 2, 0)
+
+    def deformed_positions(
+        self, nominal: Tensor, theta_d: HypoParams, *, tol: float = 1e-6, max_iter: int = 50
+    ) -> tuple[Tensor, ConvergenceReport]:
+        """Solve x + D(x) = p for x: where a nominal point p (B, N, 3) sits on the deformed shape.
+
+        Newton's method in float64 with the exact 3×3 Jacobian I + ∂D/∂x (forward mode) and step halving,
+        started at x₀ = p − D(p). Returns (x (B, N, 3) in p's dtype, ConvergenceReport). No gradient flows.
+        """
+        _check_points(nominal, theta_d.batch_size)
+        with torch.no_grad():
+            params = theta_d.detach().to(torch.float64)
+            p = nominal.detach().to(torch.float64)
+            B, N, _ = p.shape
+            eye = torch.eye(3, dtype=torch.float64, device=p.device)
+            tangents = eye.reshape(3, 1, 1, 3).expand(3, B, N, 3)
+
+            def residual(x: Tensor) -> Tensor:
+                return x + hypo_forward(x, params) - p
+
+            x = p - hypo_forward(p, params)
+            r = residual(x)
+            rn = r.norm(dim=-1)
+            it = 0
+            while it < max_iter and bool((rn > tol).any()):
+                it += 1
+                _, dD = hypo_forward_tangent(x, params, dx=tangents)  # (3, B, N, 3): column j = ∂D/∂x_j
+                J = eye + dD.permute(1, 2, 3, 0)  # (B, N, 3 out, 3 in)
+                step = torch.linalg.solve(J, r.unsqueeze(-1)).squeeze(-1)
+                bad = ~torch.isfinite(step).all(dim=-1, keepdim=True)
+                step = torch.where(bad, r, step)  # singular J: fall back to a fixed-point step
+                t = torch.ones_like(rn)
+                new_x = x - step
+                new_rn = residual(new_x).norm(dim=-1)
+                for _ in range(8):  # halve the step where the residual grew
+                    worse = new_rn > rn
+                    if not bool(worse.any()):
+                        break
+                    t = torch.where(worse, t * 0.5, t)
+                    new_x = x - t.unsqueeze(-1) * step
+                    new_rn = residual(new_x).norm(dim=-1)
+                done = rn <= tol
+                x = torch.where(done.unsqueeze(-1), x, new_x)
+                r = residual(x)
+                rn = r.norm(dim=-1)
+            failed = rn > tol
+            report = ConvergenceReport(
+                converged=not bool(failed.any()),
+                iterations=it,
+                max_residual=float(rn.max()) if rn.numel() else 0.0,
+                mean_residual=float(rn.mean()) if rn.numel() else 0.0,
+                num_failed=int(failed.sum()),
+                tol=float(tol),
+            )
+            return x.to(nominal.dtype), report
+
+
+def _check_points(x: Tensor, batch: int) -> None:
+    if x.dim() != 3 or x.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {tuple(x.shape)}")
+    if x.shape[0] != batch:
+        raise ValueError(f"points have batch {x.shape[0]} but the parameters have batch {batch}")
