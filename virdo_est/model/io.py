@@ -187,10 +187,27 @@ def _read_bytes(path: Path) -> bytes:
 
 
 def _parse_header(path: Path, data: bytes) -> dict[str, Any]:
-    if data[:1] == b"\x80" or data[:2] == b"PK":
-        kind = "a zip archive (torch.save)" if data[:2] == b"PK" else "a Python pickle"
-        raise ModelFileError(f"{path}: is {kind}, not a safetensors model file; refusing to load it "
-                             "(pickles can run code)")
+    try:
+        return _parse_safetensors_header(path, data)
+    except ModelFileError:
+        kind = _foreign_kind(data)
+        if kind:
+            raise ModelFileError(
+                f"{path}: is {kind}, not a safetensors model file; refusing to load it (pickles can run code)"
+            ) from None
+        raise
+
+
+def _foreign_kind(data: bytes) -> str:
+    """Recognise files that must never be unpickled: a raw pickle or a torch.save zip archive."""
+    if len(data) >= 2 and data[0] == 0x80 and 2 <= data[1] <= 5:
+        return "a Python pickle"
+    if data[:4] == b"PK\x03\x04":
+        return "a zip archive (torch.save)"
+    return ""
+
+
+def _parse_safetensors_header(path: Path, data: bytes) -> dict[str, Any]:
     if len(data) < 8:
         raise ModelFileError(f"{path}: truncated or empty ({len(data)} bytes), not a safetensors model file")
     (n,) = struct.unpack("<Q", data[:8])
