@@ -1,0 +1,443 @@
+"""Latent inference: the problem (residuals of a partial cloud under the model), the solvers, their result.
+
+The paper infers the contact feature c (k = 4 numbers) of a frame from a partial object cloud by
+minimising the mean |s(x; c)| over the observed points with Adam (60 steps, cold start c ~ N(0, 0.01²),
+lr 3e-2), with the measured reaction force u and the object code α fixed. Here the same objective is a
+*problem* object, and the optimisers are separate *solver* objects that return a small :class:`SolveResult`:
+
+* :class:`LatentProblem` — an abstract residual problem over a small vector: differentiable residuals
+  ``r(c)`` (torch) and their linearisation ``(r, J)`` (numpy, float64), plus an optional Gaussian prior.
+* :class:`VirdoLatentProblem` — the VIRDO problem. Residuals are the deformed SDF at the observed points
+  (normalised units, the model's normalised object frame) and, optionally, one-sided free-space terms at
+  points sampled along the camera rays in front of the observed surface (``min(s, 0)``: a free-space point
+  must not be inside). Everything that does not depend on c is done once when the problem is built (θ_o, the
+  α and u parts of the hyper-network's hidden pre-activation); the Jacobian is exact and cheap, by forward
+  tangents through the piecewise-affine map c → z → θ_d and the hypo-networks. With ``estimate_force=True``
+  the variable is ``[c ; u_N]`` (k + 3) and the reaction force is estimated jointly (frames without F/T).
+* :class:`AdamSolver` — the paper's baseline.
+* :class:`LevenbergMarquardtSolver` (and :class:`GaussNewtonSolver`, no initial damping) — robust
+  (Huber/Cauchy IRLS) Levenberg–Marquardt with the prior, warm-startable, returning the Laplace covariance.
+
+Units: residuals are SDF values in normalised units (metres = value × ``scale_m``); c has no unit; the force
+part of a joint variable is in newtons (object frame, the fixture's reaction, as ``docs/interfaces.md``).
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import math
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from virdo_est.errors import ConfigError, VirdoError
+
+RobustLoss = Literal["none", "huber", "cauchy"]
+
+
+class InferenceError(VirdoError):
+    """A latent problem was built from unusable input (wrong shapes, unknown object)."""
+
+
+class SolveStatus(enum.Enum):
+    """How a solve ended. ``ok`` ones carry a usable estimate."""
+
+    CONVERGED = "converged"
+    """The step (in the metric of the posterior information) or the cost change fell below tolerance."""
+    MAX_ITERATIONS = "max_iterations"
+    """The iteration budget ran out; the estimate is the best one seen."""
+    NO_DATA = "no_data"
+    """Too few finite observed points to constrain the latent."""
+    NON_FINITE = "non_finite"
+    """The residuals or the Jacobian became NaN/inf at the starting point."""
+    DIVERGED = "diverged"
+    """No step decreased the cost (damping ran away) or the cost became non-finite and could not recover."""
+
+    @property
+    def ok(self) -> bool:
+        return self in (SolveStatus.CONVERGED, SolveStatus.MAX_ITERATIONS)
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """The outcome of one latent solve.
+
+    ``c`` (d,) float64 — the estimate (d = problem dimension: k, or k + 3 when the force is estimated);
+    ``covariance`` (d, d) float64 — its Laplace (Gauss–Newton) covariance, NaN where none could be computed;
+    ``residual`` — mean |r| over the data (surface) residuals at ``c``, normalised SDF units (paper's loss);
+    ``cost`` — the final robust objective (dimensionless); ``iterations`` — linearisations (LM), steps (Adam);
+    ``noise_sigma`` — the residual noise scale the covariance assumes (normalised units);
+    ``elapsed_s`` — wall time of the solve.
+    """
+
+    c: np.ndarray
+    covariance: np.ndarray
+    residual: float
+    cost: float
+    iterations: int
+    status: SolveStatus
+    noise_sigma: float = float("nan")
+    elapsed_s: float = 0.0
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status.ok
+
+
+@dataclass(frozen=True)
+class LatentPrior:
+    """A Gaussian prior on the problem variable: mean (d,) and precision (d, d), float64."""
+
+    mean: np.ndarray
+    precision: np.ndarray
+
+    @staticmethod
+    def isotropic(mean: np.ndarray, sigma: float | np.ndarray) -> LatentPrior:
+        """N(mean, diag(sigma²)); ``sigma`` a scalar or (d,)."""
+        m = np.asarray(mean, dtype=np.float64).reshape(-1)
+        s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), m.shape)
+        if not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ConfigError(f"prior sigma must be positive and finite, got {sigma!r}")
+        return LatentPrior(m, np.diag(1.0 / s**2))
+
+    def cost(self, c: np.ndarray) -> float:
+        d = c - self.mean
+        return 0.5 * float(d @ self.precision @ d)
+
+
+class LatentProblem(abc.ABC):
+    """A least-squares problem over a small variable (d numbers).
+
+    Subclasses give differentiable residuals ``residuals(c) -> (N,)`` and may override ``linearize`` with an
+    exact fast Jacobian (the default uses ``torch.func.jacfwd``). ``num_data`` leading residuals are the data
+    (surface) terms whose mean |r| is the reported residual; any further residuals are auxiliary terms.
+    """
+
+    prior: LatentPrior | None = None
+
+    @property
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """Number of unknowns d."""
+
+    @property
+    @abc.abstractmethod
+    def num_data(self) -> int:
+        """Number of data residuals (the first ones of ``residuals``)."""
+
+    @abc.abstractmethod
+    def residuals(self, c: Tensor) -> Tensor:
+        """c (d,) float32 tensor → residuals (N,) float32, differentiable w.r.t. c."""
+
+    def linearize(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (N,) and Jacobian (N, d) at c (d,), both float64."""
+        ct = torch.as_tensor(np.asarray(c, dtype=np.float32))
+        with torch.no_grad():
+            r = self.residuals(ct)
+        J = torch.func.jacfwd(self.residuals)(ct)
+        return r.double().numpy(), J.double().numpy()
+
+    def evaluate(self, c: np.ndarray) -> np.ndarray:
+        """Residuals (N,) float64 at c without the Jacobian."""
+        with torch.no_grad():
+            return self.residuals(torch.as_tensor(np.asarray(c, dtype=np.float32))).double().numpy()
+
+
+# --------------------------------------------------------------------------------------------- solvers
+
+
+@dataclass(frozen=True)
+class AdamConfig:
+    """The paper's baseline optimiser (``colab/inference.ipynb`` of the public code)."""
+
+    steps: int = 60
+    """Number of Adam steps."""
+    lr: float = 3e-2
+    """Adam learning rate."""
+    init_std: float = 0.01
+    """Cold start: c ~ N(0, init_std²) (ignored when an initial value is given)."""
+    seed: int = 0
+    """Seed of the cold-start draw."""
+    use_prior: bool = False
+    """Add the problem's Gaussian prior to the loss (the paper has none)."""
+    covariance: bool = True
+    """Compute the Gauss–Newton covariance at the final c (one linearisation, outside the steps)."""
+    noise_sigma: float = 0.005
+    """Residual noise (normalised SDF units) assumed by that covariance."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or not self.lr > 0 or not self.init_std >= 0 or not self.noise_sigma > 0:
+            raise ConfigError(f"adam config: steps >= 1, lr > 0, init_std >= 0, noise_sigma > 0; got {self}")
+
+
+class AdamSolver:
+    """Adam on ``mean |r_data|`` (+ optional prior), as the paper's inference."""
+
+    def __init__(self, config: AdamConfig | None = None) -> None:
+        self.config = config or AdamConfig()
+
+    def solve(self, problem: LatentProblem, init: np.ndarray | None = None) -> SolveResult:
+        """Minimise the paper's loss from ``init`` (d,) or from a seeded N(0, init_std²) draw."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        if problem.num_data < 1:
+            return _failed(problem.dim, SolveStatus.NO_DATA, "no observed points", t0)
+        if init is None:
+            gen = torch.Generator().manual_seed(cfg.seed)
+            c0 = torch.randn(problem.dim, generator=gen) * cfg.init_std
+        else:
+            c0 = torch.as_tensor(np.asarray(init, dtype=np.float32)).reshape(problem.dim).clone()
+        c = c0.clone().requires_grad_(True)
+        opt = torch.optim.Adam([c], lr=cfg.lr)
+        prior = problem.prior if cfg.use_prior else None
+        pm = pp = None
+        if prior is not None:
+            pm = torch.as_tensor(prior.mean, dtype=torch.float32)
+            pp = torch.as_tensor(prior.precision, dtype=torch.float32)
+        n = problem.num_data
+        best_loss = math.inf
+        best_c = c0.detach().clone()
+        for _ in range(cfg.steps):
+            opt.zero_grad(set_to_none=True)
+            r = problem.residuals(c)
+            loss = r[:n].abs().mean()
+            if pm is not None and pp is not None:
+                d = c - pm
+                loss = loss + 0.5 * (d @ pp @ d) / n
+            if not torch.isfinite(loss):
+                break
+            if float(loss) < best_loss:
+                best_loss = float(loss)
+                best_c = c.detach().clone()
+            loss.backward()
+            opt.step()
+        c_final = c.detach()
+        r_final = problem.evaluate(c_final.double().numpy())
+        if np.all(np.isfinite(r_final)) and float(np.abs(r_final[:n]).mean()) <= best_loss:
+            best_c = c_final
+        cb = best_c.double().numpy()
+        if not np.all(np.isfinite(cb)):
+            return _failed(problem.dim, SolveStatus.NON_FINITE, "Adam produced a non-finite latent", t0)
+        if cfg.covariance:
+            r_c, J = problem.linearize(cb)
+            cov = _laplace_covariance(J, np.ones(len(r_c)), cfg.noise_sigma, prior=problem.prior)
+        else:
+            r_c = problem.evaluate(cb)
+            cov = np.full((problem.dim, problem.dim), np.nan)
+        res = float(np.abs(r_c[:n]).mean())
+        status = SolveStatus.MAX_ITERATIONS if math.isfinite(res) else SolveStatus.DIVERGED
+        return SolveResult(
+            c=cb, covariance=cov, residual=res, cost=res, iterations=cfg.steps, status=status,
+            noise_sigma=cfg.noise_sigma, elapsed_s=time.perf_counter() - t0,
+        )
+
+
+@dataclass(frozen=True)
+class LMConfig:
+    """Robust Levenberg–Marquardt over the latent (Gauss–Newton when ``initial_damping`` is 0)."""
+
+    max_iterations: int = 10
+    """Most linearisations (residual + Jacobian evaluations) per solve."""
+    noise_sigma: float = 0.005
+    """Residual noise scale σ in normalised SDF units: residuals are divided by it before the robust loss."""
+    robust: RobustLoss = "huber"
+    """Robust loss on r/σ: ``none`` (least squares), ``huber`` or ``cauchy``."""
+    robust_scale: float = 2.0
+    """The robust loss's threshold in units of σ (outliers beyond it are down-weighted)."""
+    initial_damping: float = 1e-3
+    """Starting λ of the damped normal equations (H + λ diag(H)) δ = −g."""
+    step_tolerance: float = 1e-2
+    """Converged when the step's squared Mahalanobis length δᵀHδ falls below this (a tenth of a std)."""
+    cost_tolerance: float = 1e-6
+    """… or when the relative cost decrease of an accepted step falls below this."""
+    max_damping: float = 1e8
+    """Give up (DIVERGED) when λ must rise above this to find a decreasing step."""
+    covariance_scale: Literal["fixed", "estimate"] = "estimate"
+    """``estimate``: scale the covariance by the residuals' estimated variance factor σ̂²/σ² (Laplace
+    with a fitted noise level); ``fixed``: trust ``noise_sigma``."""
+    min_data: int = 8
+    """Fewer finite data residuals than this → NO_DATA."""
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ConfigError(f"lm config: max_iterations must be >= 1, got {self.max_iterations}")
+        if not self.noise_sigma > 0 or not self.robust_scale > 0:
+            raise ConfigError(f"lm config: noise_sigma and robust_scale must be > 0, got {self}")
+        if self.robust not in ("none", "huber", "cauchy"):
+            raise ConfigError(f"lm config: robust must be none|huber|cauchy, got {self.robust!r}")
+        if self.covariance_scale not in ("fixed", "estimate"):
+            raise ConfigError(
+                f"lm config: covariance_scale must be fixed|estimate, not {self.covariance_scale!r}"
+            )
+        if self.initial_damping < 0:
+            raise ConfigError(f"lm config: initial_damping must be >= 0, got {self.initial_damping}")
+
+
+def robust_weights(e: np.ndarray, kind: RobustLoss, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """IRLS weights w (ρ'(e)/e) and per-residual costs ρ(e) of normalised residuals e (N,)."""
+    a = np.abs(e)
+    if kind == "none":
+        return np.ones_like(e), 0.5 * e * e
+    if kind == "huber":
+        inl = a <= k
+        w = np.where(inl, 1.0, k / np.maximum(a, 1e-300))
+        rho = np.where(inl, 0.5 * e * e, k * a - 0.5 * k * k)
+        return w, rho
+    q = (e / k) ** 2
+    return 1.0 / (1.0 + q), 0.5 * k * k * np.log1p(q)
+
+
+class LevenbergMarquardtSolver:
+    """Robust Levenberg–Marquardt on ``Σ ρ(r_i/σ) + ½ (c − μ)ᵀ Λ (c − μ)``.
+
+    Each iteration linearises once (residuals + exact Jacobian) at the trial point; an accepted trial's
+    linearisation is reused, so a warm-started frame that needs one step costs two linearisations, and one
+    whose start is already within a tenth of a standard deviation costs one. The returned covariance is
+    ``(Jᵀ W J / σ² + Λ)⁻¹`` at the estimate (optionally scaled by the fitted variance factor).
+    """
+
+    def __init__(self, config: LMConfig | None = None) -> None:
+        self.config = config or LMConfig()
+
+    def _cost(
+        self, r: np.ndarray, c: np.ndarray, prior: LatentPrior | None
+    ) -> tuple[float, np.ndarray]:
+        cfg = self.config
+        w, rho = robust_weights(r / cfg.noise_sigma, cfg.robust, cfg.robust_scale)
+        cost = float(rho.sum()) + (prior.cost(c) if prior is not None else 0.0)
+        return cost, w
+
+    def solve(self, problem: LatentProblem, init: np.ndarray | None = None) -> SolveResult:
+        """Solve from ``init`` (d,) float (default: the prior mean, else zeros)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        d = problem.dim
+        prior = problem.prior
+        if problem.num_data < cfg.min_data:
+            msg = f"{problem.num_data} observed points (< {cfg.min_data})"
+            return _failed(d, SolveStatus.NO_DATA, msg, t0)
+        if init is None:
+            c = prior.mean.copy() if prior is not None else np.zeros(d)
+        else:
+            c = np.asarray(init, dtype=np.float64).reshape(d).copy()
+        if not np.all(np.isfinite(c)):
+            c = prior.mean.copy() if prior is not None else np.zeros(d)
+        r, J = problem.linearize(c)
+        iterations = 1
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+            return _failed(d, SolveStatus.NON_FINITE, "non-finite residuals or Jacobian at the start", t0)
+        cost, w = self._cost(r, c, prior)
+        lam = cfg.initial_damping
+        s2 = cfg.noise_sigma**2
+        status = SolveStatus.MAX_ITERATIONS
+        message = ""
+        while True:
+            H = (J.T * w) @ J / s2
+            g = J.T @ (w * r) / s2
+            if prior is not None:
+                H = H + prior.precision
+                g = g + prior.precision @ (c - prior.mean)
+            step = _damped_step(H, g, lam)
+            if step is None:
+                status, message = SolveStatus.DIVERGED, "singular normal equations"
+                break
+            mahal = float(step @ H @ step)
+            if mahal < cfg.step_tolerance:
+                c = c + step  # within a tenth of a std of the optimum of this linearisation
+                status = SolveStatus.CONVERGED
+                break
+            if iterations >= cfg.max_iterations:
+                break
+            accepted = False
+            while True:
+                c_try = c + step
+                r_t, J_t = problem.linearize(c_try)
+                iterations += 1
+                finite = bool(np.all(np.isfinite(r_t)) and np.all(np.isfinite(J_t)))
+                if finite:
+                    cost_t, w_t = self._cost(r_t, c_try, prior)
+                    if cost_t <= cost:
+                        accepted = True
+                        break
+                lam = max(lam * 10.0, 1e-4)
+                if lam > cfg.max_damping or iterations >= cfg.max_iterations:
+                    break
+                step = _damped_step(H, g, lam)
+                if step is None:
+                    break
+            if not accepted:
+                if lam > cfg.max_damping:
+                    status, message = SolveStatus.DIVERGED, "no decreasing step (damping ran away)"
+                break
+            rel = (cost - cost_t) / max(abs(cost), 1e-300)
+            c, r, J, cost, w = c_try, r_t, J_t, cost_t, w_t
+            lam = lam / 10.0 if lam > 0 else 0.0
+            if rel < cfg.cost_tolerance:
+                status = SolveStatus.CONVERGED
+                break
+        n = problem.num_data
+        cov = _laplace_covariance(J, w, cfg.noise_sigma, prior=prior)
+        sigma_used = cfg.noise_sigma
+        if cfg.covariance_scale == "estimate":
+            active = (np.abs(r) > 0) | np.any(J != 0, axis=1)
+            n_eff = float(w[active].sum()) - d
+            if n_eff > 0:
+                factor = float((w * (r / cfg.noise_sigma) ** 2)[active].sum()) / n_eff
+                if math.isfinite(factor) and factor > 0:
+                    sigma_used = cfg.noise_sigma * math.sqrt(factor)
+                    cov = _laplace_covariance(J, w, sigma_used, prior=prior)
+        return SolveResult(
+            c=c, covariance=cov, residual=float(np.abs(r[:n]).mean()), cost=cost, iterations=iterations,
+            status=status, noise_sigma=sigma_used, elapsed_s=time.perf_counter() - t0, message=message,
+        )
+
+
+class GaussNewtonSolver(LevenbergMarquardtSolver):
+    """Gauss–Newton: :class:`LevenbergMarquardtSolver` without initial damping (damped on failed steps)."""
+
+    def __init__(self, config: LMConfig | None = None) -> None:
+        base = config or LMConfig()
+        super().__init__(LMConfig(**{**base.__dict__, "initial_damping": 0.0}))
+
+
+def _damped_step(H: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray | None:
+    A = H + lam * np.diag(np.maximum(np.diag(H), 1e-12))
+    try:
+        L = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return None
+    y = np.linalg.solve(L, -g)
+    step = np.linalg.solve(L.T, y)
+    return step if np.all(np.isfinite(step)) else None
+
+
+def _laplace_covariance(
+    J: np.ndarray, w: np.ndarray, sigma: float, *, prior: LatentPrior | None
+) -> np.ndarray:
+    d = J.shape[1]
+    H = (J.T * w) @ J / sigma**2
+    if prior is not None:
+        H = H + prior.precision
+    try:
+        cov = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return np.full((d, d), np.nan)
+    cov = 0.5 * (cov + cov.T)
+    if not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(cov) <= 0):
+        return np.full((d, d), np.nan)
+    return cov
+
+
+def _failed(d: int, status: SolveStatus, message: str, t0: float) -> SolveResult:
+    nan = float("nan")
+    return SolveResult(
+        c=np.full(d, np.nan), covariance=np.full((d, d), np.nan), residual=nan, cost=nan, iterations=0,
+        status=status, elapsed_s=time.perf_counter() - t0, message=message,
+    )
+
