@@ -1,0 +1,269 @@
+"""A TF buffer: static and dynamic transforms, slerp in time, chained and reversed lookups.
+
+Records are duck-typed: anything with ``parent``, ``child``, ``translation`` (3,) metres, ``quaternion_xyzw``
+(4,), ``header_stamp_ns`` (int) and ``static`` (bool), e.g. ``replay.sources.TransformStamped``. A record
+``parent -> child`` holds ``T_parent_child`` (it maps child-frame coordinates into the parent frame),
+as ROS TF.
+
+``lookup(target, source, stamp_ns)`` returns ``T_target_source``: ``p_target = T.apply(p_source)``.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+from calibration.errors import CalibrationError
+from calibration.transforms import RigidTransform, _quat_xyzw, _vec3
+
+
+class TFError(CalibrationError):
+    """A lookup failed: frames not connected, unknown frame, or a time outside the buffered range."""
+
+
+class TransformRecordLike(Protocol):
+    """What :meth:`TFBuffer.add` reads from a record."""
+
+    @property
+    def parent(self) -> str: ...
+    @property
+    def child(self) -> str: ...
+    @property
+    def translation(self) -> ArrayLike: ...
+    @property
+    def quaternion_xyzw(self) -> ArrayLike: ...
+    @property
+    def header_stamp_ns(self) -> int: ...
+    @property
+    def static(self) -> bool: ...
+
+
+@dataclass
+class _Edge:
+    """One parent -> child edge: a constant transform (static) or a time series (dynamic)."""
+
+    parent: str
+    child: str
+    static: RigidTransform | None = None
+    stamps: list[int] = field(default_factory=list)
+    translations: list[NDArray[np.float64]] = field(default_factory=list)
+    quats: list[NDArray[np.float64]] = field(default_factory=list)
+    _cache: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def insert(self, stamp_ns: int, t: NDArray[np.float64], q: NDArray[np.float64]) -> None:
+        self._cache = None
+        if not self.stamps or stamp_ns > self.stamps[-1]:
+            self.stamps.append(stamp_ns)
+            self.translations.append(t)
+            self.quats.append(q)
+            return
+        i = bisect.bisect_left(self.stamps, stamp_ns)
+        if i < len(self.stamps) and self.stamps[i] == stamp_ns:  # same stamp again: the later record wins
+            self.translations[i] = t
+            self.quats[i] = q
+            return
+        self.stamps.insert(i, stamp_ns)
+        self.translations.insert(i, t)
+        self.quats.insert(i, q)
+
+    def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+        if self._cache is None:
+            q = np.array(self.quats)
+            # keep consecutive quaternions in the same hemisphere so interpolation takes the short way
+            for i in range(1, len(q)):
+                if np.dot(q[i], q[i - 1]) < 0:
+                    q[i] = -q[i]
+            self._cache = (np.array(self.stamps, dtype=np.int64), np.array(self.translations), q)
+        return self._cache
+
+    def at(
+        self, stamps_ns: NDArray[np.int64], tolerance_ns: int, *, target: str, source: str
+    ) -> tuple[Rotation, NDArray[np.float64]]:
+        """Rotations (N) and translations (N, 3) of ``T_parent_child`` at the stamps."""
+        n = len(stamps_ns)
+        if self.static is not None:
+            return (
+                Rotation.from_quat(np.tile(self.static.rotation.as_quat(), (n, 1))),
+                np.tile(self.static.translation, (n, 1)),
+            )
+        ts, tr, q = self.arrays()
+        lo, hi = int(ts[0]), int(ts[-1])
+        bad = (stamps_ns < lo - tolerance_ns) | (stamps_ns > hi + tolerance_ns)
+        if np.any(bad):
+            bad_stamp = int(stamps_ns[np.flatnonzero(bad)[0]])
+            raise TFError(
+                f"cannot look up {target} <- {source} at stamp {bad_stamp} ns: "
+                f"transform {self.parent} -> {self.child} is buffered only for [{lo}, {hi}] ns "
+                f"({len(ts)} samples; tolerance {tolerance_ns} ns)"
+            )
+        s = np.clip(stamps_ns, lo, hi)
+        if len(ts) == 1:
+            return Rotation.from_quat(np.tile(q[0], (n, 1))), np.tile(tr[0], (n, 1))
+        j = np.clip(np.searchsorted(ts, s, side="right"), 1, len(ts) - 1)
+        i0 = j - 1
+        dt = (ts[j] - ts[i0]).astype(np.float64)
+        alpha = (s - ts[i0]).astype(np.float64) / dt
+        r0 = Rotation.from_quat(q[i0])
+        r1 = Rotation.from_quat(q[j])
+        rel = (r0.inv() * r1).as_rotvec()
+        rot = r0 * Rotation.from_rotvec(rel * alpha[:, None])
+        trans = tr[i0] * (1.0 - alpha)[:, None] + tr[j] * alpha[:, None]
+        return rot, trans
+
+
+class TFBuffer:
+    """A buffer of TF edges forming a forest (each child has one parent).
+
+    ``tolerance_ns``: a lookup up to this far outside an edge's buffered stamps is clamped to the nearest
+    sample instead of failing (int nanoseconds, same clock as the records' ``header_stamp_ns``).
+    """
+
+    def __init__(self, *, tolerance_ns: int = 0) -> None:
+        if tolerance_ns < 0:
+            raise CalibrationError(f"tolerance_ns must be >= 0, got {tolerance_ns}")
+        self.tolerance_ns = int(tolerance_ns)
+        self._edges: dict[str, _Edge] = {}  # keyed by child frame
+
+    # filling ----------------------------------------------------------------------------------------------
+    def add(self, record: TransformRecordLike) -> None:
+        """Add one TF record (static or dynamic); see the module docstring for the attributes read."""
+        parent, child = str(record.parent).strip("/"), str(record.child).strip("/")
+        if not parent or not child or parent == child:
+            raise CalibrationError(
+                f"TF record has bad frame names: parent {record.parent!r}, child {record.child!r}"
+            )
+        t = _vec3(record.translation, name=f"TF {parent} -> {child} translation")
+        q = _quat_xyzw(record.quaternion_xyzw, name=f"TF {parent} -> {child} quaternion_xyzw")
+        self.add_transform(
+            parent,
+            child,
+            RigidTransform(Rotation.from_quat(q), t),
+            stamp_ns=int(record.header_stamp_ns),
+            static=bool(record.static),
+        )
+
+    def add_transform(
+        self, parent: str, child: str, transform: RigidTransform, *, stamp_ns: int = 0, static: bool = False
+    ) -> None:
+        """Add ``T_parent_child`` directly (e.g. a hand-eye result as a static transform)."""
+        edge = self._edges.get(child)
+        if edge is not None and edge.parent != parent:
+            raise CalibrationError(
+                f"TF frame {child!r} already has parent {edge.parent!r}; a transform from {parent!r} "
+                "would give it two"
+            )
+        if edge is None:
+            if self._is_ancestor(child, parent):
+                raise CalibrationError(f"TF {parent} -> {child} would close a loop in the frame tree")
+            edge = _Edge(parent, child)
+            self._edges[child] = edge
+        if static:
+            edge.static = transform
+        else:
+            if edge.static is not None:
+                raise CalibrationError(
+                    f"TF {parent} -> {child} is static; a dynamic transform for it is ambiguous"
+                )
+            edge.insert(int(stamp_ns), transform.translation, transform.quaternion_xyzw)
+
+    # queries ----------------------------------------------------------------------------------------------
+    @property
+    def frames(self) -> set[str]:
+        """Every frame name seen."""
+        out = set(self._edges)
+        out.update(e.parent for e in self._edges.values())
+        return out
+
+    def parent_of(self, frame: str) -> str | None:
+        """The parent of ``frame``, or None for a root."""
+        e = self._edges.get(frame)
+        return None if e is None else e.parent
+
+    def root_of(self, frame: str) -> str:
+        """The root of the tree that holds ``frame``."""
+        self._require(frame)
+        while (p := self.parent_of(frame)) is not None:
+            frame = p
+        return frame
+
+    def time_range(self, parent: str, child: str) -> tuple[int, int] | None:
+        """(first, last) buffered stamp of a dynamic edge in ns; None for a static edge."""
+        e = self._edges.get(child)
+        if e is None or e.parent != parent:
+            raise TFError(f"no transform {parent} -> {child} in the buffer")
+        if e.static is not None:
+            return None
+        return e.stamps[0], e.stamps[-1]
+
+    def can_transform(self, target: str, source: str, stamp_ns: int) -> bool:
+        """Whether :meth:`lookup` would succeed."""
+        try:
+            self.lookup(target, source, stamp_ns)
+        except TFError:
+            return False
+        return True
+
+    def lookup(self, target: str, source: str, stamp_ns: int) -> RigidTransform:
+        """``T_target_source`` at ``stamp_ns`` (int ns), slerp-interpolated between buffered samples."""
+        rot, trans = self.lookup_many(target, source, np.array([int(stamp_ns)], dtype=np.int64))
+        return RigidTransform(rot[0], trans[0])
+
+    def lookup_many(
+        self, target: str, source: str, stamps_ns: ArrayLike
+    ) -> tuple[Rotation, NDArray[np.float64]]:
+        """Vectorised :meth:`lookup`: rotations (N stacked) and translations (N, 3) of ``T_target_source``."""
+        stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        target, source = target.strip("/"), source.strip("/")
+        self._require(target, other=source)
+        self._require(source, other=target)
+        n = len(stamps)
+        up_s = self._chain(source)
+        up_t = self._chain(target)
+        common = next((f for f in up_s if f in set(up_t)), None)
+        if common is None:
+            raise TFError(
+                f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})"
+            )
+        rot_s, tr_s = self._to_ancestor(up_s, common, stamps, target=target, source=source)  # T_common_source
+        rot_t, tr_t = self._to_ancestor(up_t, common, stamps, target=target, source=source)  # T_common_target
+        inv = rot_t.inv()
+        rot = inv * rot_s
+        trans = inv.apply(tr_s - tr_t)
+        return rot, np.asarray(trans, dtype=np.float64).reshape(n, 3)
+
+    # internals --------------------------------------------------------------------------------------------
+    def _require(self, frame: str, *, other: str | None = None) -> None:
+        if frame not in self.frames:
+            known = ", ".join(sorted(self.frames)) or "none"
+            extra = f" (looking up {frame!r} <-> {other!r})" if other is not None else ""
+            raise TFError(f"unknown TF frame {frame!r}{extra}; known frames: {known}")
+
+    def _chain(self, frame: str) -> list[str]:
+        out = [frame]
+        while (p := self.parent_of(out[-1])) is not None:
+            out.append(p)
+        return out
+
+    def _is_ancestor(self, maybe_ancestor: str, frame: str) -> bool:
+        return maybe_ancestor in self._chain(frame) if frame in self.frames else maybe_ancestor == frame
+
+    def _to_ancestor(
+        self, chain: list[str], ancestor: str, stamps: NDArray[np.int64], *, target: str, source: str
+    ) -> tuple[Rotation, NDArray[np.float64]]:
+        n = len(stamps)
+        rot = Rotation.from_quat(np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
+        trans = np.zeros((n, 3))
+        for frame in chain:
+            if frame == ancestor:
+                break
+            edge = self._edges[frame]
+            r_e, t_e = edge.at(stamps, self.tolerance_ns, target=target, source=source)
+            # T_parent_source = T_parent_frame @ T_frame_source
+            trans = r_e.apply(trans) + t_e
+            rot = r_e * rot
+        return rot, trans
