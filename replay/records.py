@@ -1,0 +1,149 @@
+"""Typed records decoded from robot logs (one frozen dataclass per message kind).
+
+Every record carries the topic it came from, ``log_time_ns`` (the time the recorder wrote it, the log's
+own clock) and ``header_stamp_ns`` (the sender's ``header.stamp``; for header-less messages such as
+``geometry_msgs/Wrench`` it equals ``log_time_ns``), both ``int`` nanoseconds, and the ``frame_id`` the data
+is expressed in. Arrays are numpy, read-only views are never handed out: each record owns its arrays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One undecoded message as stored in the log.
+
+    ``data`` is the serialized payload, byte for byte (CDR for ROS 2 logs, ROS 1 serialization for ``.bag``);
+    ``msgtype`` is the normalised ROS 2 style type name (``pkg/msg/Type``); ``channel_id`` the reader's id of
+    the channel/connection it came on (-1 when unknown).
+    """
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    data: bytes
+    channel_id: int = -1
+
+
+@dataclass(frozen=True)
+class DepthImage:
+    """A depth image.
+
+    ``depth_m`` (H, W) float32, metres, in the camera frame ``frame_id`` (an ``*_optical_frame``: z forward);
+    invalid pixels (0 in the recorded image, or non-finite) are NaN. ``encoding`` is the recorded encoding
+    (``16UC1``/``mono16`` millimetres or ``32FC1`` metres).
+    """
+
+    topic: str
+    log_time_ns: int
+    header_stamp_ns: int
+    frame_id: str
+    depth_m: F32
+    encoding: str
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """Camera intrinsics as recorded (``sensor_msgs/CameraInfo``).
+
+    ``K`` (3, 3) float64 pixels, ``D`` (n,) float64, ``R`` (3, 3), ``P`` (3, 4) float64; ``width``/``height``
+    pixels; ``distortion_model`` as recorded (``plumb_bob``, ``rational_polynomial``, ``equidistant`` ...).
+    """
+
+    topic: str
+    log_time_ns: int
+    header_stamp_ns: int
+    frame_id: str
+    width: int
+    height: int
+    K: F64
+    D: F64
+    distortion_model: str
+    R: F64
+    P: F64
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A point cloud (``sensor_msgs/PointCloud2``, x/y/z only).
+
+    ``points`` (N, 3) float32 metres in ``frame_id``; N = height × width, row-major, non-finite points
+    kept (organised clouds mark missing returns with NaN); ``height``/``width`` as recorded (height 1:
+    unorganised).
+    """
+
+    topic: str
+    log_time_ns: int
+    header_stamp_ns: int
+    frame_id: str
+    points: F32
+    height: int
+    width: int
+
+
+@dataclass(frozen=True)
+class WrenchStamped:
+    """A force/torque sample as recorded (raw: bias and payload not removed).
+
+    ``force`` (3,) float64 newtons, ``torque`` (3,) float64 newton-metres, both in the sensor frame
+    ``frame_id`` (empty for a header-less ``geometry_msgs/Wrench``). ``interpolated`` is True for a sample the
+    aligner interpolated at a frame's stamp.
+    """
+
+    topic: str
+    log_time_ns: int
+    header_stamp_ns: int
+    frame_id: str
+    force: F64
+    torque: F64
+    interpolated: bool = False
+
+
+@dataclass(frozen=True)
+class TransformStamped:
+    """One transform of a TF message: the pose of ``child`` in ``parent``.
+
+    ``translation`` (3,) float64 metres, ``quaternion_xyzw`` (4,) float64 (unit, ROS order x, y, z, w), so
+    that ``p_parent = R(q) @ p_child + t``. ``frame_id`` equals ``parent``. ``static``: from ``/tf_static``.
+    """
+
+    topic: str
+    log_time_ns: int
+    header_stamp_ns: int
+    frame_id: str
+    parent: str
+    child: str
+    translation: F64
+    quaternion_xyzw: F64
+    static: bool
+
+
+Record = DepthImage | CameraInfo | PointCloud | WrenchStamped | TransformStamped
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One aligned frame: a depth image with what replay needs at its stamp.
+
+    ``index`` counts emitted frames from 0; ``log_time_ns`` is the depth image's log time; ``stamp_ns`` the
+    time the frame is aligned at (the depth header stamp with ``time_source="header"``, else its log time).
+    ``wrench`` is the raw wrench linearly interpolated at ``stamp_ns`` (None when no sample lies within the
+    tolerance); ``camera_info`` the latest intrinsics received (None if the log has none);
+    ``transforms`` the TF records read since the previous frame, static ones first.
+    """
+
+    index: int
+    log_time_ns: int
+    stamp_ns: int
+    depth: DepthImage
+    camera_info: CameraInfo | None
+    wrench: WrenchStamped | None
+    transforms: tuple[TransformStamped, ...] = field(default=())

@@ -1,0 +1,257 @@
+"""Turn decoded ROS messages (from rosbags or from mcap_ros2) into typed records.
+
+Both decoding stacks give objects with attribute access; they differ in how arrays come back (rosbags:
+numpy arrays; mcap_ros2: ``bytes`` for ``uint8[]`` and lists otherwise) and ROS 1 and ROS 2 differ in field
+names (``K`` vs ``k``, ``nsec`` vs ``nanosec``). The functions here accept all of these.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from replay.errors import LogReadError
+from replay.records import (
+    CameraInfo,
+    DepthImage,
+    PointCloud,
+    Record,
+    TransformStamped,
+    WrenchStamped,
+)
+
+IMAGE = "sensor_msgs/msg/Image"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+WRENCH = "geometry_msgs/msg/Wrench"
+TF2 = "tf2_msgs/msg/TFMessage"
+TF1 = "tf/msg/tfMessage"
+
+#: Message types :func:`to_records` decodes, by role.
+DEPTH_TYPES = (IMAGE,)
+CAMERA_INFO_TYPES = (CAMERA_INFO,)
+CLOUD_TYPES = (POINT_CLOUD2,)
+WRENCH_TYPES = (WRENCH_STAMPED, WRENCH)
+TF_TYPES = (TF2, TF1)
+SUPPORTED_TYPES = frozenset(DEPTH_TYPES + CAMERA_INFO_TYPES + CLOUD_TYPES + WRENCH_TYPES + TF_TYPES)
+
+_PF_DTYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+def normalize_type(name: str) -> str:
+    """``pkg/Type`` (ROS 1, MCAP ros1 profile) or ``pkg/msg/Type`` -> ``pkg/msg/Type``."""
+    parts = name.split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name
+
+
+def _field(msg: Any, *names: str) -> Any:
+    for name in names:
+        if hasattr(msg, name):
+            return getattr(msg, name)
+    raise AttributeError(f"message has none of the fields {', '.join(names)}")
+
+
+def stamp_ns(stamp: Any) -> int:
+    """A ROS time (``sec`` + ``nanosec``/``nsec``) as int nanoseconds."""
+    sec = int(_field(stamp, "sec", "secs"))
+    nsec = int(_field(stamp, "nanosec", "nsec", "nsecs"))
+    return sec * 1_000_000_000 + nsec
+
+
+def _bytes(data: Any) -> np.ndarray:
+    if isinstance(data, np.ndarray):
+        return data.view(np.uint8).reshape(-1)
+    if isinstance(data, bytes | bytearray | memoryview):
+        return np.frombuffer(data, dtype=np.uint8)
+    return np.asarray(data, dtype=np.uint8)
+
+
+def _f64(values: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    arr = np.array(values, dtype=np.float64)
+    return arr.reshape(shape) if shape is not None else arr
+
+
+def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
+    """A ``sensor_msgs/Image`` with encoding 16UC1/mono16 (mm) or 32FC1 (m) -> :class:`DepthImage`."""
+    enc = str(msg.encoding)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    big = bool(msg.is_bigendian)
+    dtype: np.dtype[Any]
+    if enc in ("16UC1", "mono16"):
+        dtype, scale = np.dtype(">u2" if big else "<u2"), 0.001
+    elif enc == "32FC1":
+        dtype, scale = np.dtype(">f4" if big else "<f4"), 1.0
+    else:
+        raise LogReadError(
+            f"topic {topic}: image encoding {enc!r} is not a depth encoding (expected 16UC1, mono16 or 32FC1)"
+        )
+    buf = _bytes(msg.data)
+    row = w * dtype.itemsize
+    if step < row or buf.size < step * (h - 1) + row:
+        raise LogReadError(
+            f"topic {topic}: image data of {buf.size} bytes too short for {w}x{h} {enc} with step {step}"
+        )
+    if h == 0 or w == 0:
+        pixels = np.zeros((h, w), dtype=dtype)
+    elif step == row:
+        pixels = buf[: h * row].view(dtype).reshape(h, w)
+    else:
+        rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row), strides=(step, 1))
+        pixels = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
+    depth = pixels.astype(np.float32)
+    if scale != 1.0:
+        depth *= np.float32(scale)
+    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    return DepthImage(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        depth_m=depth,
+        encoding=enc,
+    )
+
+
+def decode_camera_info(msg: Any, *, topic: str, log_time_ns: int) -> CameraInfo:
+    """A ``sensor_msgs/CameraInfo`` (ROS 1 ``K``/``D`` or ROS 2 ``k``/``d`` names) -> :class:`CameraInfo`."""
+    return CameraInfo(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        width=int(msg.width),
+        height=int(msg.height),
+        K=_f64(_field(msg, "k", "K"), (3, 3)),
+        D=_f64(_field(msg, "d", "D")),
+        distortion_model=str(msg.distortion_model),
+        R=_f64(_field(msg, "r", "R"), (3, 3)),
+        P=_f64(_field(msg, "p", "P"), (3, 4)),
+    )
+
+
+def decode_point_cloud(msg: Any, *, topic: str, log_time_ns: int) -> PointCloud:
+    """A ``sensor_msgs/PointCloud2`` with float x, y, z fields (any order, padding, row padding)."""
+    fields = {str(f.name): f for f in msg.fields}
+    missing = [c for c in "xyz" if c not in fields]
+    if missing:
+        raise LogReadError(f"topic {topic}: PointCloud2 has no field {missing[0]!r}")
+    h, w = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    end = ">" if bool(msg.is_bigendian) else "<"
+    names, formats, offsets = [], [], []
+    for c in "xyz":
+        f = fields[c]
+        if int(f.datatype) not in _PF_DTYPES:
+            raise LogReadError(f"topic {topic}: PointCloud2 field {c!r} has unknown datatype {f.datatype}")
+        names.append(c)
+        formats.append(end + _PF_DTYPES[int(f.datatype)])
+        offsets.append(int(f.offset))
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    buf = _bytes(msg.data)
+    if (
+        point_step <= 0
+        or row_step < w * point_step
+        or buf.size < (row_step * (h - 1) + w * point_step if h else 0)
+    ):
+        raise LogReadError(
+            f"topic {topic}: PointCloud2 data of {buf.size} bytes does not fit {w}x{h} points "
+            f"(point_step {point_step}, row_step {row_step})"
+        )
+    if h * w == 0:
+        pts = np.zeros((0, 3), dtype=np.float32)
+    else:
+        if row_step == w * point_step or h == 1:
+            a = np.frombuffer(buf[: h * w * point_step].tobytes(), dtype=dt)
+        else:
+            a = np.concatenate(
+                [
+                    np.frombuffer(buf[r * row_step : r * row_step + w * point_step].tobytes(), dtype=dt)
+                    for r in range(h)
+                ]
+            )
+        pts = np.stack([a["x"], a["y"], a["z"]], axis=-1).astype(np.float32)
+    return PointCloud(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        points=pts,
+        height=h,
+        width=w,
+    )
+
+
+def _vec(v: Any) -> np.ndarray:
+    return np.array([float(v.x), float(v.y), float(v.z)], dtype=np.float64)
+
+
+def decode_wrench(msg: Any, msgtype: str, *, topic: str, log_time_ns: int) -> WrenchStamped:
+    """``geometry_msgs/WrenchStamped`` or header-less ``geometry_msgs/Wrench`` -> :class:`WrenchStamped`."""
+    if msgtype == WRENCH:
+        return WrenchStamped(
+            topic=topic,
+            log_time_ns=log_time_ns,
+            header_stamp_ns=log_time_ns,
+            frame_id="",
+            force=_vec(msg.force),
+            torque=_vec(msg.torque),
+        )
+    return WrenchStamped(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        force=_vec(msg.wrench.force),
+        torque=_vec(msg.wrench.torque),
+    )
+
+
+def decode_tf(msg: Any, *, topic: str, log_time_ns: int) -> list[TransformStamped]:
+    """A ``tf2_msgs/TFMessage`` or legacy ``tf/tfMessage`` -> one record per transform."""
+    static = topic.rstrip("/").endswith("tf_static")
+    out = []
+    for tr in msg.transforms:
+        q = tr.transform.rotation
+        parent = str(tr.header.frame_id).lstrip("/")
+        out.append(
+            TransformStamped(
+                topic=topic,
+                log_time_ns=log_time_ns,
+                header_stamp_ns=stamp_ns(tr.header.stamp),
+                frame_id=parent,
+                parent=parent,
+                child=str(tr.child_frame_id).lstrip("/"),
+                translation=_vec(tr.transform.translation),
+                quaternion_xyzw=np.array([float(q.x), float(q.y), float(q.z), float(q.w)], dtype=np.float64),
+                static=static,
+            )
+        )
+    return out
+
+
+def to_records(msg: Any, msgtype: str, *, topic: str, log_time_ns: int) -> list[Record]:
+    """Decode one message of a supported type (see :data:`SUPPORTED_TYPES`) into records.
+
+    Raises :class:`LogReadError` naming the topic for an unsupported type or malformed content.
+    """
+    try:
+        if msgtype == IMAGE:
+            return [decode_depth(msg, topic=topic, log_time_ns=log_time_ns)]
+        if msgtype == CAMERA_INFO:
+            return [decode_camera_info(msg, topic=topic, log_time_ns=log_time_ns)]
+        if msgtype == POINT_CLOUD2:
+            return [decode_point_cloud(msg, topic=topic, log_time_ns=log_time_ns)]
+        if msgtype in WRENCH_TYPES:
+            return [decode_wrench(msg, msgtype, topic=topic, log_time_ns=log_time_ns)]
+        if msgtype in TF_TYPES:
+            return list(decode_tf(msg, topic=topic, log_time_ns=log_time_ns))
+    except (AttributeError, ValueError, TypeError) as exc:
+        raise LogReadError(f"topic {topic}: malformed {msgtype} message: {exc}") from exc
+    raise LogReadError(
+        f"topic {topic}: message type {msgtype} is not one replay decodes "
+        f"(supported: {', '.join(sorted(SUPPORTED_TYPES))})"
+    )
