@@ -41,10 +41,13 @@ def full_file() -> CalibrationFile:
     T = RigidTransform(Rotation.from_euler("xyz", [10, -20, 30], degrees=True), np.array([0.1, -0.2, 0.3]))
     return CalibrationFile(
         camera=CameraSection(IntrinsicsOverride(fx=600.0, cy=241.5, D=(0.1, -0.05, 0.0, 0.0, 0.0)), 1e-3),
-        extrinsics=ExtrinsicsSection("base_link", "camera_optical", T, "eye_to_hand", "park+lsq", 25, 0.05, 4e-4),
+        extrinsics=ExtrinsicsSection(
+            "base_link", "camera_optical", T, "eye_to_hand", "park+lsq", 25, 0.05, 4e-4
+        ),
         ft=FTCalibration(
-            bias_force_N=np.array([1.5, -0.7, 3.2]), bias_torque_Nm=np.array([0.05, -0.02, 0.011]), mass_kg=0.85,
-            com_m=np.array([0.002, -0.004, 0.062]), frame="ft_sensor", gravity_frame="base_link", n_segments=8,
+            bias_force_N=np.array([1.5, -0.7, 3.2]), bias_torque_Nm=np.array([0.05, -0.02, 0.011]),
+            mass_kg=0.85, com_m=np.array([0.002, -0.004, 0.062]), frame="ft_sensor",
+            gravity_frame="base_link", n_segments=8,
             n_orientations=8, condition_number=12.5, residual_force_N=0.01, residual_torque_Nm=0.001,
         ),
         crop=CropSection(CropBox(np.array([0.1, 0.0, 0.0]), np.array([0.12, 0.05, 0.05]), "gripper"),
@@ -119,7 +122,7 @@ def test_round_trip(tmp_path: Path) -> None:
         (
             '[crop]\nframe = "g"\ncenter_m = [0, 0, 0]\nhalf_extent_m = [1, 1, 1]\nvoxel_m = "big"\n',
             r"crop\.voxel_m: expected a number, got 'big'",
-        ),  # fmt: skip
+        ),
         ("[camera]\nfx = true\n", r"camera\.fx: expected a number, got True"),
         ('format = "something-else"\n', r"format: expected 'virdo-est-calibration'"),
         ("version = 7\n", r"version: expected 1, got 7"),
