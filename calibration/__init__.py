@@ -39,6 +39,7 @@ from calibration.crop import (
 from calibration.errors import CalibrationError
 from calibration.handeye import HandEyeError, HandEyeResult, calibrate_hand_eye, load_pose_pairs_csv
 from calibration.segments import StaticSegment, StaticSegmentConfig, find_static_segments
+from calibration.session import PreprocessConfig, SessionPreprocessor, reaction_force_in_object
 from calibration.tf import TFBuffer, TFError
 from calibration.transforms import RigidTransform, interpolate_transforms
 from calibration.wrench import (
@@ -46,7 +47,9 @@ from calibration.wrench import (
     ContactWrench,
     FTCalibration,
     FTCalibrationError,
+    FTLogCalibration,
     WrenchCompensator,
+    calibrate_ft_from_records,
     identify_ft,
     identify_ft_from_segments,
     rebias,
@@ -68,6 +71,7 @@ __all__ = [
     "ExtrinsicsSection",
     "FTCalibration",
     "FTCalibrationError",
+    "FTLogCalibration",
     "HandEyeError",
     "HandEyeResult",
     "Intrinsics",
@@ -75,14 +79,17 @@ __all__ = [
     "ObjectCloud",
     "ObjectSection",
     "PoseRefinement",
+    "PreprocessConfig",
     "RigidTransform",
     "Roi",
+    "SessionPreprocessor",
     "StaticSegment",
     "StaticSegmentConfig",
     "TFBuffer",
     "TFError",
     "TablePlane",
     "WrenchCompensator",
+    "calibrate_ft_from_records",
     "calibrate_hand_eye",
     "crop_object_cloud",
     "crop_points",
@@ -96,6 +103,7 @@ __all__ = [
     "load_pose_pairs_csv",
     "normalise_points",
     "project_points",
+    "reaction_force_in_object",
     "rebias",
     "refine_object_pose",
     "roi_of_points",

@@ -200,6 +200,30 @@ class TFBuffer:
             return None
         return e.stamps[0], e.stamps[-1]
 
+    def time_bounds(self, target: str, source: str) -> tuple[int, int] | None:
+        """The stamps (first, last) in ns at which ``lookup(target, source, .)`` succeeds without tolerance:
+        the intersection of the buffered ranges of the dynamic edges on the path; None when every edge on it
+        is static (valid at any time). Raises :class:`TFError` when the frames are not connected."""
+        target, source = target.strip("/"), source.strip("/")
+        self._require(target, other=source)
+        self._require(source, other=target)
+        up_s, up_t = self._chain(source), self._chain(target)
+        common = next((f for f in up_s if f in set(up_t)), None)
+        if common is None:
+            raise TFError(
+                f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})"
+            )
+        lo, hi = None, None
+        for chain in (up_s, up_t):
+            for frame in chain[: chain.index(common)]:
+                e = self._edges[frame]
+                if e.static is None:
+                    lo = e.stamps[0] if lo is None else max(lo, e.stamps[0])
+                    hi = e.stamps[-1] if hi is None else min(hi, e.stamps[-1])
+        if lo is None or hi is None:
+            return None
+        return lo, hi
+
     def can_transform(self, target: str, source: str, stamp_ns: int) -> bool:
         """Whether :meth:`lookup` would succeed."""
         try:

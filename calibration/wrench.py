@@ -13,8 +13,9 @@ load transmitted through the tool.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -292,3 +293,85 @@ def rebias(
     )
     w = comp.contact_wrench(force, torque, R_gravity_sensor)
     return replace(calibration, bias_force_N=w.force_N, bias_torque_Nm=w.torque_Nm)
+
+
+@dataclass(frozen=True)
+class FTLogCalibration:
+    """Result of :func:`calibrate_ft_from_records`: the calibration, the static segments it used, and what was
+    read (``n_samples`` wrench samples, ``n_without_tf`` of them outside the TF range and skipped)."""
+
+    calibration: FTCalibration
+    segments: tuple[StaticSegment, ...]
+    n_samples: int
+    n_without_tf: int
+
+
+def calibrate_ft_from_records(
+    wrenches: Iterable[Any],
+    transforms: Iterable[Any],
+    *,
+    gravity_frame: str | None = None,
+    sensor_frame: str | None = None,
+    segment_config: StaticSegmentConfig | None = None,
+    min_orientations: int = 6,
+    gravity_m_s2: float = STANDARD_GRAVITY,
+) -> FTLogCalibration:
+    """F/T bias and payload from a recorded session: find the static segments, identify, report.
+
+    ``wrenches``: records with ``header_stamp_ns``, ``force`` (3,) N, ``torque`` (3,) N m, ``frame_id`` (the
+    sensor frame, unless ``sensor_frame`` is given); ``transforms``: TF records (see :class:`TFBuffer`).
+    Gravity is ``-gravity_m_s2`` along -z of ``gravity_frame`` (default: the root of the sensor's TF tree).
+    """
+    from calibration.tf import TFBuffer
+
+    buf = TFBuffer()
+    for tr in transforms:
+        buf.add(tr)
+    stamps: list[int] = []
+    forces: list[FloatArray] = []
+    torques: list[FloatArray] = []
+    frames: set[str] = set()
+    for w in wrenches:
+        stamps.append(int(w.header_stamp_ns))
+        forces.append(np.asarray(w.force, dtype=np.float64))
+        torques.append(np.asarray(w.torque, dtype=np.float64))
+        frames.add(str(w.frame_id).strip("/"))
+    if not stamps:
+        raise CalibrationError("F/T calibration: the log has no wrench sample")
+    if sensor_frame is None:
+        named = sorted(f for f in frames if f)
+        if len(named) != 1:
+            raise CalibrationError(
+                f"F/T calibration: the wrench samples name {len(named)} sensor frames "
+                f"({', '.join(named) or 'none'}); give the sensor frame explicitly"
+            )
+        sensor_frame = named[0]
+    sensor_frame = sensor_frame.strip("/")
+    if sensor_frame not in buf.frames:
+        raise CalibrationError(
+            f"F/T calibration: sensor frame {sensor_frame!r} is not in the TF tree "
+            f"(frames: {', '.join(sorted(buf.frames)) or 'none'})"
+        )
+    g_frame = (gravity_frame or buf.root_of(sensor_frame)).strip("/")
+    order = np.argsort(np.asarray(stamps, dtype=np.int64), kind="stable")
+    t = np.asarray(stamps, dtype=np.int64)[order]
+    F = np.stack(forces)[order]
+    T = np.stack(torques)[order]
+    bounds = buf.time_bounds(g_frame, sensor_frame)
+    keep = np.ones(len(t), dtype=bool) if bounds is None else (t >= bounds[0]) & (t <= bounds[1])
+    n_skip = int((~keep).sum())
+    if not keep.any():
+        raise CalibrationError(
+            f"F/T calibration: no wrench sample lies within the TF range of {g_frame} <- {sensor_frame}"
+        )
+    t, F, T = t[keep], F[keep], T[keep]
+    rots, pos = buf.lookup_many(g_frame, sensor_frame, t)
+    segs = find_static_segments(t, F, T, rotations=rots, positions=pos, config=segment_config)
+    cal = identify_ft_from_segments(
+        segs,
+        frame=sensor_frame,
+        gravity_frame=g_frame,
+        gravity_m_s2=gravity_m_s2,
+        min_orientations=min_orientations,
+    )
+    return FTLogCalibration(cal, tuple(segs), len(stamps), n_skip)

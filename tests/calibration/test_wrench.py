@@ -1,14 +1,18 @@
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from calibration import (
+    CalibrationError,
     FTCalibration,
     FTCalibrationError,
     StaticSegmentConfig,
     WrenchCompensator,
+    calibrate_ft_from_records,
     find_static_segments,
     identify_ft,
     identify_ft_from_segments,
@@ -164,3 +168,48 @@ def test_rebias_keeps_the_payload() -> None:
     assert new.mass_kg == MASS
     with pytest.raises(Exception, match="needs the sensor orientation"):
         WrenchCompensator(cal).contact_wrench(f[0], t[0])
+
+
+@dataclass(frozen=True)
+class WrenchRec:
+    header_stamp_ns: int
+    force: np.ndarray
+    torque: np.ndarray
+    frame_id: str = "ft_sensor"
+
+
+@dataclass(frozen=True)
+class TFRec:
+    parent: str
+    child: str
+    translation: np.ndarray
+    quaternion_xyzw: np.ndarray
+    header_stamp_ns: int
+    static: bool = False
+
+
+def records(rots: Rotation):
+    stamps, F, T, R = synthetic_stream(rots, rate_hz=100)
+    wr = [WrenchRec(int(s), f, t) for s, f, t in zip(stamps, F, T, strict=True)]
+    # TF: world -> flange (dynamic, at 50 Hz) -> ft_sensor (static, identity rotation offset)
+    tf = [TFRec("flange", "ft_sensor", np.array([0.0, 0.0, 0.05]), np.array([0.0, 0.0, 0.0, 1.0]), 0, True)]
+    for i in range(0, len(stamps), 2):
+        tf.append(TFRec("world", "flange", np.array([0.4, 0.0, 0.6]), R[i].as_quat(), int(stamps[i])))
+    return wr, tf
+
+
+def test_calibrate_ft_from_records() -> None:
+    wr, tf = records(ORIENTATIONS)
+    res = calibrate_ft_from_records(wr, tf)
+    cal = res.calibration
+    assert cal.frame == "ft_sensor"
+    assert cal.gravity_frame == "world"
+    assert res.n_samples == len(wr)
+    assert len(res.segments) == 8
+    assert abs(cal.mass_kg - MASS) / MASS < 0.01
+    assert np.max(np.abs(cal.bias_force_N - F0)) < 0.02
+    wr2, tf2 = records(ORIENTATIONS[:2])
+    with pytest.raises(FTCalibrationError, match="found 2: record 4 more"):
+        calibrate_ft_from_records(wr2, tf2)
+    with pytest.raises(CalibrationError, match="'nowhere' is not in the TF tree"):
+        calibrate_ft_from_records(wr2, tf2, sensor_frame="nowhere")
