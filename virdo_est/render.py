@@ -230,17 +230,24 @@ def _camera_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
     return d
 
 
-_RAY_CACHE: dict[CameraIntrinsics, npt.NDArray[np.float64]] = {}
+_RAY_CACHE: dict[CameraIntrinsics, tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]] = {}
 
 
-def _cached_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
-    rays = _RAY_CACHE.get(intrinsics)
-    if rays is None:
+def _cached_rays_and_inv_norm(intrinsics: CameraIntrinsics
+                              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
+    """Camera-frame rays (H, W, 3) float64 (z = 1) and 1 / their lengths (H, W) float32, cached."""
+    hit = _RAY_CACHE.get(intrinsics)
+    if hit is None:
         if len(_RAY_CACHE) > 8:
             _RAY_CACHE.clear()
         rays = _camera_rays(intrinsics)
-        _RAY_CACHE[intrinsics] = rays
-    return rays
+        hit = (rays, (1.0 / np.linalg.norm(rays, axis=-1)).astype(np.float32))
+        _RAY_CACHE[intrinsics] = hit
+    return hit
+
+
+def _cached_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
+    return _cached_rays_and_inv_norm(intrinsics)[0]
 
 
 def render_depth(meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics,
@@ -273,26 +280,24 @@ def render_depth(meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics,
                                   o3d.core.Tensor.from_numpy(np.ascontiguousarray(F, dtype=np.uint32)))
         geometry_ids.append(int(gid))
 
-    d_cam = _cached_rays(intrinsics)
+    d_cam, inv_norm = _cached_rays_and_inv_norm(intrinsics)
     R = T[:3, :3]
-    d_world = d_cam @ R.T
     rays = np.empty((intrinsics.height, intrinsics.width, 6), dtype=np.float32)
     rays[..., :3] = T[:3, 3]
-    rays[..., 3:] = d_world
+    np.matmul(d_cam, R.T, out=rays[..., 3:], casting="same_kind")
     ans = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=0)
     t_hit = ans["t_hit"].numpy()
     gids = ans["geometry_ids"].numpy()
     normals = ans["primitive_normals"].numpy()
 
     hit = np.isfinite(t_hit)
-    depth = np.where(hit, t_hit, np.nan).astype(np.float32)
+    depth = np.where(hit, t_hit, np.float32(np.nan)).astype(np.float32, copy=False)
     lut = np.full(max(geometry_ids) + 1, -1, dtype=np.int32)
     lut[np.asarray(geometry_ids)] = np.arange(len(geometry_ids), dtype=np.int32)
     mesh_id = np.full(t_hit.shape, -1, dtype=np.int32)
     mesh_id[hit] = lut[gids[hit].astype(np.int64)]
-    dn = d_world / np.linalg.norm(d_world, axis=-1, keepdims=True)
-    cos = np.abs(np.einsum("hwc,hwc->hw", dn, normals.astype(np.float64)))
-    cos = np.where(hit, cos, 0.0).astype(np.float32)
+    dots = np.einsum("hwc,hwc->hw", rays[..., 3:], normals)
+    cos = np.where(hit, np.abs(dots) * inv_norm, np.float32(0.0)).astype(np.float32, copy=False)
     return RenderResult(depth_m=depth, mesh_id=mesh_id, cos_incidence=cos, T_world_cam=T)
 
 
@@ -329,19 +334,23 @@ def apply_depth_noise(result: RenderResult, *, intrinsics: CameraIntrinsics,
         raise RenderError(f"depth image shape {z.shape} does not match the intrinsics "
                           f"({intrinsics.height}, {intrinsics.width})")
     valid = np.isfinite(z)
-    sigma = (z.astype(np.float64) ** 2) * (cfg.subpixel_px / (intrinsics.fx * cfg.baseline_m))
-    noisy = z.astype(np.float64) + np.where(valid, sigma, 0.0) * rng.standard_normal(z.shape)
+    z64 = np.where(valid, z, 0.0).astype(np.float64)
+    sigma = z64 * z64 * (cfg.subpixel_px / (intrinsics.fx * cfg.baseline_m))
+    noisy = z64 + sigma * rng.standard_normal(z.shape)
 
-    u = rng.random(z.shape)
-    # dropout probability: 0 below grazing_start_deg, 1 beyond grazing_end_deg, linear in the angle between
-    ang = np.rad2deg(np.arccos(np.clip(result.cos_incidence.astype(np.float64), 0.0, 1.0)))
-    p_drop = np.clip((ang - cfg.grazing_start_deg) / (cfg.grazing_end_deg - cfg.grazing_start_deg), 0.0, 1.0)
-    drop = u < p_drop
+    # survival probability = product over the independent dropout causes; one uniform draw per pixel
+    cos = result.cos_incidence
+    keep_p = np.ones(z.shape, dtype=np.float64)
+    grazing = cos < np.cos(np.deg2rad(cfg.grazing_start_deg))
+    if grazing.any():
+        # dropout probability: 0 below grazing_start_deg, 1 beyond grazing_end_deg, linear in the angle
+        ang = np.rad2deg(np.arccos(np.clip(cos[grazing].astype(np.float64), 0.0, 1.0)))
+        keep_p[grazing] = 1.0 - np.clip(
+            (ang - cfg.grazing_start_deg) / (cfg.grazing_end_deg - cfg.grazing_start_deg), 0.0, 1.0)
     if cfg.edge_dropout > 0.0:
-        edges = _discontinuity_edges(z, cfg.edge_jump_m)
-        drop |= edges & (rng.random(z.shape) < cfg.edge_dropout)
-    if cfg.speckle > 0.0:
-        drop |= rng.random(z.shape) < cfg.speckle
+        keep_p[_discontinuity_edges(z, cfg.edge_jump_m)] *= 1.0 - cfg.edge_dropout
+    keep_p *= 1.0 - cfg.speckle
+    drop = rng.random(z.shape) >= keep_p
     keep = valid & ~drop & (noisy >= cfg.min_depth_m) & (noisy <= cfg.max_depth_m)
     return np.where(keep, noisy, np.nan).astype(np.float32)
 
