@@ -37,7 +37,13 @@ from calibration.crop import (
     refine_object_pose,
 )
 from calibration.errors import CalibrationError
-from calibration.handeye import HandEyeError, HandEyeResult, calibrate_hand_eye, load_pose_pairs_csv
+from calibration.handeye import (
+    HandEyeError,
+    HandEyeResult,
+    calibrate_hand_eye,
+    load_pose_pairs_csv,
+    pose_pairs_from_tf,
+)
 from calibration.segments import StaticSegment, StaticSegmentConfig, find_static_segments
 from calibration.session import PreprocessConfig, SessionPreprocessor, reaction_force_in_object
 from calibration.tf import TFBuffer, TFError
@@ -102,6 +108,7 @@ __all__ = [
     "interpolate_transforms",
     "load_pose_pairs_csv",
     "normalise_points",
+    "pose_pairs_from_tf",
     "project_points",
     "reaction_force_in_object",
     "rebias",

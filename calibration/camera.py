@@ -42,9 +42,7 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise CalibrationError(
-                f"intrinsics: width and height must be > 0, got {self.width}x{self.height}"
-            )
+            raise CalibrationError(f"intrinsics: width and height must be > 0, got {self.width}x{self.height}")
         for name in ("fx", "fy"):
             v = getattr(self, name)
             if not np.isfinite(v) or v <= 0:
@@ -109,9 +107,7 @@ class Intrinsics:
             K = P[:, :3]
             D, model = (), "none"
         if K[0, 0] == 0 and override is None:
-            raise CalibrationError(
-                "CameraInfo: K is all zeros (uncalibrated camera); give intrinsics in [camera]"
-            )
+            raise CalibrationError("CameraInfo: K is all zeros (uncalibrated camera); give intrinsics in [camera]")
         out = cls(
             width=width,
             height=height,
@@ -161,9 +157,7 @@ def distort_normalised(xy: ArrayLike, coefficients: ArrayLike) -> FloatArray:
     return np.stack([xd, yd], axis=1)
 
 
-def undistort_normalised(
-    xy_distorted: ArrayLike, coefficients: ArrayLike, *, iterations: int = 20
-) -> FloatArray:
+def undistort_normalised(xy_distorted: ArrayLike, coefficients: ArrayLike, *, iterations: int = 20) -> FloatArray:
     """Invert :func:`distort_normalised` by fixed-point iteration (N, 2) -> (N, 2)."""
     d = np.asarray(xy_distorted, dtype=np.float64)
     k1, k2, p1, p2, k3, k4, k5, k6 = np.asarray(coefficients, dtype=np.float64)
@@ -232,17 +226,13 @@ def depth_scale_for(depth: NDArray[Any], depth_scale_m: float | None) -> float:
     """Metres per depth unit: given, else 1e-3 for integer images (16UC1 = mm), 1.0 for float (32FC1 = m)."""
     if depth_scale_m is not None:
         if not np.isfinite(depth_scale_m) or depth_scale_m <= 0:
-            raise CalibrationError(
-                f"depth_scale_m must be a positive number of metres per unit, got {depth_scale_m}"
-            )
+            raise CalibrationError(f"depth_scale_m must be a positive number of metres per unit, got {depth_scale_m}")
         return float(depth_scale_m)
     if np.issubdtype(depth.dtype, np.integer):
         return 1e-3
     if np.issubdtype(depth.dtype, np.floating):
         return 1.0
-    raise CalibrationError(
-        f"depth image has unsupported dtype {depth.dtype} (expected uint16 mm or float metres)"
-    )
+    raise CalibrationError(f"depth image has unsupported dtype {depth.dtype} (expected uint16 mm or float metres)")
 
 
 def depth_to_points(
@@ -265,8 +255,7 @@ def depth_to_points(
         raise CalibrationError(f"depth image: expected shape (H, W), got {d.shape}")
     if d.shape != (intrinsics.height, intrinsics.width):
         raise CalibrationError(
-            f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics are "
-            f"{intrinsics.width}x{intrinsics.height}"
+            f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics are {intrinsics.width}x{intrinsics.height}"
         )
     scale = depth_scale_for(d, depth_scale_m)
     r = roi or Roi(0, 0, intrinsics.width, intrinsics.height)
@@ -299,9 +288,7 @@ def project_points(points: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
     xy[z <= 0] = np.nan
     if intrinsics.distorted:
         xy = distort_normalised(xy, intrinsics.coefficients())
-    return np.stack(
-        [xy[:, 0] * intrinsics.fx + intrinsics.cx, xy[:, 1] * intrinsics.fy + intrinsics.cy], axis=1
-    )
+    return np.stack([xy[:, 0] * intrinsics.fx + intrinsics.cx, xy[:, 1] * intrinsics.fy + intrinsics.cy], axis=1)
 
 
 def roi_of_points(points: ArrayLike, intrinsics: Intrinsics, *, margin_px: int = 2) -> Roi:

@@ -107,9 +107,7 @@ def _check(where: str, table: Any, schema: dict[str, tuple[str, bool]]) -> dict[
         raise CalibrationFileError(f"{where}: expected a table, got {type(table).__name__}")
     for key in table:
         if key not in schema:
-            raise CalibrationFileError(
-                f"{where}.{key}: unknown key (expected one of: {', '.join(sorted(schema))})"
-            )
+            raise CalibrationFileError(f"{where}.{key}: unknown key (expected one of: {', '.join(sorted(schema))})")
     out: dict[str, Any] = {}
     for key, (kind, required) in schema.items():
         name = f"{where}.{key}"
@@ -127,9 +125,7 @@ def _check(where: str, table: Any, schema: dict[str, tuple[str, bool]]) -> dict[
             ok = isinstance(v, int | float) and not isinstance(v, bool)
             v = float(v) if ok else v
         else:
-            ok = isinstance(v, list) and all(
-                isinstance(x, int | float) and not isinstance(x, bool) for x in v
-            )
+            ok = isinstance(v, list) and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
             if ok and kind in ("vec3", "vec4"):
                 ok = len(v) == (3 if kind == "vec3" else 4)
             if ok and not all(math.isfinite(x) for x in v):
@@ -188,9 +184,7 @@ _TABLES = ("camera", "extrinsics", "ft", "crop", "object")
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:
     """Drop None and non-finite floats (TOML readers disagree on nan)."""
-    return {
-        k: v for k, v in d.items() if v is not None and not (isinstance(v, float) and not math.isfinite(v))
-    }
+    return {k: v for k, v in d.items() if v is not None and not (isinstance(v, float) and not math.isfinite(v))}
 
 
 def _vec(a: Any) -> list[float]:
@@ -215,9 +209,7 @@ class CalibrationFile:
         names = {f.name for f in fields(self)}
         for k in sections:
             if k not in names:
-                raise CalibrationError(
-                    f"calibration file has no section {k!r} (expected one of {sorted(names)})"
-                )
+                raise CalibrationError(f"calibration file has no section {k!r} (expected one of {sorted(names)})")
         return replace(self, **sections)
 
     # reading ----------------------------------------------------------------------------------------------
@@ -258,9 +250,7 @@ class CalibrationFile:
             c = _check("camera", data["camera"], _CAMERA)
             depth_scale = c.pop("depth_scale_m", None)
             if depth_scale is not None and depth_scale <= 0:
-                raise CalibrationFileError(
-                    f"camera.depth_scale_m: expected a positive number, got {depth_scale}"
-                )
+                raise CalibrationFileError(f"camera.depth_scale_m: expected a positive number, got {depth_scale}")
             if "D" in c:
                 c["D"] = tuple(c["D"])
             camera = CameraSection(IntrinsicsOverride(**c), depth_scale)
@@ -313,9 +303,7 @@ class CalibrationFile:
             })  # fmt: skip
         if self.crop is not None:
             c = self.crop
-            cfg = {
-                fl.name: getattr(c.config, fl.name) for fl in fields(CropConfig) if fl.name != "depth_scale_m"
-            }
+            cfg = {fl.name: getattr(c.config, fl.name) for fl in fields(CropConfig) if fl.name != "depth_scale_m"}
             out["crop"] = _finite({
                 "frame": c.box.frame, "center_m": _vec(c.box.center_m),
                 "half_extent_m": _vec(c.box.half_extent_m),

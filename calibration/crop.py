@@ -36,9 +36,7 @@ class CropBox:
         c = np.array(self.center_m, dtype=np.float64)
         h = np.array(self.half_extent_m, dtype=np.float64)
         if c.shape != (3,) or not np.all(np.isfinite(c)):
-            raise CalibrationError(
-                f"crop.center_m: expected 3 finite numbers (metres), got {c.ravel().tolist()}"
-            )
+            raise CalibrationError(f"crop.center_m: expected 3 finite numbers (metres), got {c.ravel().tolist()}")
         if h.shape != (3,) or not np.all(np.isfinite(h)) or np.any(h <= 0):
             raise CalibrationError(
                 f"crop.half_extent_m: expected 3 positive numbers (metres), got {h.ravel().tolist()}"
@@ -182,13 +180,10 @@ class CropConfig:
             if not math.isfinite(v) or v < 0:
                 raise CalibrationError(f"crop.{name}: expected a finite number >= 0, got {v}")
         if self.outlier_neighbors < 0:
-            raise CalibrationError(
-                f"crop.outlier_neighbors: expected an integer >= 0, got {self.outlier_neighbors}"
-            )
+            raise CalibrationError(f"crop.outlier_neighbors: expected an integer >= 0, got {self.outlier_neighbors}")
         if not self.max_depth_m > self.min_depth_m:
             raise CalibrationError(
-                f"crop.max_depth_m: expected a number > min_depth_m ({self.min_depth_m}), "
-                f"got {self.max_depth_m}"
+                f"crop.max_depth_m: expected a number > min_depth_m ({self.min_depth_m}), got {self.max_depth_m}"
             )
 
 
@@ -233,9 +228,7 @@ def _voxel_and_outliers(P: FloatArray, cfg: CropConfig) -> tuple[FloatArray, int
         pc = pc.voxel_down_sample(cfg.voxel_m)
     n_voxel = len(pc.points)
     if cfg.outlier_neighbors > 0 and n_voxel > cfg.outlier_neighbors:
-        pc, _ = pc.remove_statistical_outlier(
-            nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio
-        )
+        pc, _ = pc.remove_statistical_outlier(nb_neighbors=cfg.outlier_neighbors, std_ratio=cfg.outlier_std_ratio)
     return np.asarray(pc.points, dtype=np.float64), n_voxel
 
 
@@ -352,9 +345,7 @@ def refine_object_pose(
     V = np.asarray(mesh_vertices_m, dtype=np.float64)
     Fc = np.asarray(mesh_faces, dtype=np.int32)
     if V.ndim != 2 or V.shape[1] != 3 or Fc.ndim != 2 or Fc.shape[1] != 3 or len(Fc) == 0:
-        raise CalibrationError(
-            f"object mesh: expected vertices (V, 3) and faces (F, 3), got {V.shape}, {Fc.shape}"
-        )
+        raise CalibrationError(f"object mesh: expected vertices (V, 3) and faces (F, 3), got {V.shape}, {Fc.shape}")
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(Fc))
     mesh.compute_triangle_normals()
     o3d.utility.random.seed(int(seed))

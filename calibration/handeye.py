@@ -18,7 +18,7 @@ import csv
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -85,9 +85,7 @@ def _check_pairs(T_base_gripper: Sequence[RigidTransform], T_camera_target: Sequ
     return n
 
 
-def _opencv_start(
-    A: Sequence[RigidTransform], B: Sequence[RigidTransform], setup: str, method: str
-) -> RigidTransform:
+def _opencv_start(A: Sequence[RigidTransform], B: Sequence[RigidTransform], setup: str, method: str) -> RigidTransform:
     import cv2
 
     flags = {
@@ -233,4 +231,50 @@ def load_pose_pairs_csv(path: str | Path) -> tuple[list[RigidTransform], list[Ri
                     raise CalibrationError(f"{p}:{line}: {exc}") from exc
     except UnicodeDecodeError as exc:
         raise CalibrationError(f"{p}: not a text CSV file ({exc.reason})") from exc
+    return A, B
+
+
+def pose_pairs_from_tf(
+    buffer: Any,
+    stamps_ns: Sequence[int],
+    *,
+    base_frame: str,
+    gripper_frame: str,
+    camera_frame: str,
+    target_frame: str,
+    settle_ns: int = 100_000_000,
+    max_motion_m: float = 0.001,
+    max_motion_deg: float = 0.2,
+    min_step_deg: float = 2.0,
+    min_step_m: float = 0.005,
+) -> tuple[list[RigidTransform], list[RigidTransform]]:
+    """Pose pairs (``T_base_gripper``, ``T_camera_target``) from a TF buffer at the stamps of target detections.
+
+    A stamp is kept when the robot is still within ``settle_ns`` either side of it (moves less than
+    ``max_motion_m`` / ``max_motion_deg``; detections during motion are badly synchronised) and its pose
+    differs from the last kept one by ``min_step_deg`` or ``min_step_m`` (repeats add no information).
+    ``buffer`` is a :class:`calibration.tf.TFBuffer`.
+    """
+    from calibration.tf import TFError
+
+    A: list[RigidTransform] = []
+    B: list[RigidTransform] = []
+    for s in sorted(int(x) for x in stamps_ns):
+        try:
+            a = buffer.lookup(base_frame, gripper_frame, s)
+            b = buffer.lookup(camera_frame, target_frame, s)
+        except TFError:
+            continue
+        still = True
+        for ds in (-settle_ns, settle_ns):
+            if buffer.can_transform(base_frame, gripper_frame, s + ds):
+                o = buffer.lookup(base_frame, gripper_frame, s + ds)
+                if a.distance_to(o) > max_motion_m or np.rad2deg(a.angle_to(o)) > max_motion_deg:
+                    still = False
+        if not still:
+            continue
+        if A and A[-1].distance_to(a) < min_step_m and np.rad2deg(A[-1].angle_to(a)) < min_step_deg:
+            continue
+        A.append(a)
+        B.append(b)
     return A, B

@@ -85,9 +85,7 @@ def find_static_segments(
     T = np.asarray(torque, dtype=np.float64)
     n = len(t)
     if F.shape != (n, 3) or T.shape != (n, 3):
-        raise CalibrationError(
-            f"wrench: expected force and torque of shape ({n}, 3), got {F.shape} and {T.shape}"
-        )
+        raise CalibrationError(f"wrench: expected force and torque of shape ({n}, 3), got {F.shape} and {T.shape}")
     if n == 0:
         return []
     if np.any(np.diff(t) < 0):

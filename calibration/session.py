@@ -79,9 +79,7 @@ class SessionPreprocessor:
         if self.ft is None:
             self.ft = cal.ft
         if cal.object is not None:
-            self.tf.add_transform(
-                cal.object.parent, self.config.object_frame, cal.object.transform, static=True
-            )
+            self.tf.add_transform(cal.object.parent, self.config.object_frame, cal.object.transform, static=True)
         if cal.extrinsics is not None:
             e = cal.extrinsics
             self.tf.add_transform(e.parent, e.child, e.transform, static=True)

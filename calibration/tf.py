@@ -134,9 +134,7 @@ class TFBuffer:
         """Add one TF record (static or dynamic); see the module docstring for the attributes read."""
         parent, child = str(record.parent).strip("/"), str(record.child).strip("/")
         if not parent or not child or parent == child:
-            raise CalibrationError(
-                f"TF record has bad frame names: parent {record.parent!r}, child {record.child!r}"
-            )
+            raise CalibrationError(f"TF record has bad frame names: parent {record.parent!r}, child {record.child!r}")
         t = _vec3(record.translation, name=f"TF {parent} -> {child} translation")
         q = _quat_xyzw(record.quaternion_xyzw, name=f"TF {parent} -> {child} quaternion_xyzw")
         self.add_transform(
@@ -154,8 +152,7 @@ class TFBuffer:
         edge = self._edges.get(child)
         if edge is not None and edge.parent != parent:
             raise CalibrationError(
-                f"TF frame {child!r} already has parent {edge.parent!r}; a transform from {parent!r} "
-                "would give it two"
+                f"TF frame {child!r} already has parent {edge.parent!r}; a transform from {parent!r} would give it two"
             )
         if edge is None:
             if self._is_ancestor(child, parent):
@@ -166,9 +163,7 @@ class TFBuffer:
             edge.static = transform
         else:
             if edge.static is not None:
-                raise CalibrationError(
-                    f"TF {parent} -> {child} is static; a dynamic transform for it is ambiguous"
-                )
+                raise CalibrationError(f"TF {parent} -> {child} is static; a dynamic transform for it is ambiguous")
             edge.insert(int(stamp_ns), transform.translation, transform.quaternion_xyzw)
 
     # queries ----------------------------------------------------------------------------------------------
@@ -210,9 +205,7 @@ class TFBuffer:
         up_s, up_t = self._chain(source), self._chain(target)
         common = next((f for f in up_s if f in set(up_t)), None)
         if common is None:
-            raise TFError(
-                f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})"
-            )
+            raise TFError(f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})")
         lo, hi = None, None
         for chain in (up_s, up_t):
             for frame in chain[: chain.index(common)]:
@@ -237,9 +230,7 @@ class TFBuffer:
         rot, trans = self.lookup_many(target, source, np.array([int(stamp_ns)], dtype=np.int64))
         return RigidTransform(rot[0], trans[0])
 
-    def lookup_many(
-        self, target: str, source: str, stamps_ns: ArrayLike
-    ) -> tuple[Rotation, NDArray[np.float64]]:
+    def lookup_many(self, target: str, source: str, stamps_ns: ArrayLike) -> tuple[Rotation, NDArray[np.float64]]:
         """Vectorised :meth:`lookup`: rotations (N stacked) and translations (N, 3) of ``T_target_source``."""
         stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
         target, source = target.strip("/"), source.strip("/")
@@ -250,9 +241,7 @@ class TFBuffer:
         up_t = self._chain(target)
         common = next((f for f in up_s if f in set(up_t)), None)
         if common is None:
-            raise TFError(
-                f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})"
-            )
+            raise TFError(f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})")
         rot_s, tr_s = self._to_ancestor(up_s, common, stamps, target=target, source=source)  # T_common_source
         rot_t, tr_t = self._to_ancestor(up_t, common, stamps, target=target, source=source)  # T_common_target
         inv = rot_t.inv()

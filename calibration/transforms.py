@@ -33,9 +33,7 @@ def _quat_xyzw(value: ArrayLike, *, name: str) -> FloatArray:
         raise CalibrationError(f"{name}: expected 4 finite numbers (x, y, z, w), got shape {q.shape}")
     n = float(np.linalg.norm(q))
     if not 0.9 < n < 1.1:
-        raise CalibrationError(
-            f"{name}: quaternion (x, y, z, w) {q.tolist()} is not unit length (norm {n:.4g})"
-        )
+        raise CalibrationError(f"{name}: quaternion (x, y, z, w) {q.tolist()} is not unit length (norm {n:.4g})")
     return q / n
 
 
@@ -115,9 +113,7 @@ class RigidTransform:
         """Composition: ``(T_a_b @ T_b_c) = T_a_c``."""
         if not isinstance(other, RigidTransform):
             return NotImplemented
-        return RigidTransform(
-            self.rotation * other.rotation, self.rotation.apply(other.translation) + self.translation
-        )
+        return RigidTransform(self.rotation * other.rotation, self.rotation.apply(other.translation) + self.translation)
 
     def apply(self, points: ArrayLike) -> FloatArray:
         """Map points (N, 3) or (3,) from the source frame to the target frame; float64, metres."""

@@ -108,9 +108,7 @@ def identify_ft(
     T = np.asarray(torque, dtype=np.float64).reshape(-1, 3)
     n = len(F)
     if len(T) != n or len(rotations) != n:
-        raise CalibrationError(
-            f"identify_ft: {len(rotations)} rotations, {n} forces, {len(T)} torques (must match)"
-        )
+        raise CalibrationError(f"identify_ft: {len(rotations)} rotations, {n} forces, {len(T)} torques (must match)")
     g_G = np.array([0.0, 0.0, -gravity_m_s2])
     g_S = rotations.inv().apply(np.tile(g_G, (n, 1))) if n else np.zeros((0, 3))
     k = distinct_orientations(g_S, min_angle_rad=min_angle_rad) if n else 0
@@ -236,9 +234,7 @@ class WrenchCompensator:
         F = np.asarray(force, dtype=np.float64) - c.bias_force_N
         T = np.asarray(torque, dtype=np.float64) - c.bias_torque_Nm
         if F.shape[-1:] != (3,) or T.shape != F.shape:
-            raise CalibrationError(
-                f"wrench: force and torque must both be (3,) or (N, 3), got {F.shape}, {T.shape}"
-            )
+            raise CalibrationError(f"wrench: force and torque must both be (3,) or (N, 3), got {F.shape}, {T.shape}")
         if c.mass_kg > 0:
             if R_gravity_sensor is None:
                 raise CalibrationError(
@@ -271,9 +267,7 @@ def tare(
             f"{(config or StaticSegmentConfig()).min_duration_ns / 1e9:.2g} s somewhere)"
         )
     s = segs[0]
-    return FTCalibration(
-        bias_force_N=s.mean_force_N, bias_torque_Nm=s.mean_torque_Nm, frame=frame, n_segments=1
-    )
+    return FTCalibration(bias_force_N=s.mean_force_N, bias_torque_Nm=s.mean_torque_Nm, frame=frame, n_segments=1)
 
 
 def rebias(

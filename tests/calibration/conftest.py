@@ -74,9 +74,7 @@ def intrinsics() -> Intrinsics:
 def make_scene(intrinsics: Intrinsics) -> Callable[..., Scene]:
     """A camera 0.8 m above the table, tilted 20 deg, looking at an ellipsoid held 0.25 m above the table."""
 
-    def make(
-        *, with_object: bool = True, object_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    ) -> Scene:
+    def make(*, with_object: bool = True, object_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Scene:
         # camera optical frame: z forward; table frame: z up. The camera looks down, tilted by 20 deg.
         R_table_cam = Rotation.from_euler("x", [[180.0 + 20.0]], degrees=True)[0]
         T_table_camera = RigidTransform(R_table_cam, np.array([0.0, -0.25, 0.8]))

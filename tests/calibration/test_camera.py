@@ -46,9 +46,7 @@ def test_plumb_bob_back_projection_agrees_with_opencv(intrinsics: Intrinsics) ->
     depth = np.full((intr.height, intr.width), 0.8, dtype=np.float32)
     dp = depth_to_points(depth, intr)
     # OpenCV projects our points (its own distortion model) back onto the pixel grid
-    uv, _ = cv2.projectPoints(
-        dp.points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.K, np.array(D_PLUMB)
-    )
+    uv, _ = cv2.projectPoints(dp.points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.K, np.array(D_PLUMB))
     np.testing.assert_allclose(uv.reshape(-1, 2), dp.pixels, atol=1e-4)
     # and ignoring the distortion would have been a real error at the corners (mm at 0.8 m)
     plain = depth_to_points(depth, intrinsics)

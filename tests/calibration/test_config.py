@@ -70,9 +70,7 @@ def test_round_trip(tmp_path: Path) -> None:
     assert g.ft.n_segments == 8
     assert g.ft.frame == "ft_sensor"
     assert g.extrinsics is not None
-    np.testing.assert_allclose(
-        g.extrinsics.transform.matrix, full_file().extrinsics.transform.matrix, atol=1e-12
-    )  # type: ignore[union-attr]
+    np.testing.assert_allclose(g.extrinsics.transform.matrix, full_file().extrinsics.transform.matrix, atol=1e-12)  # type: ignore[union-attr]
     assert g.camera is not None
     assert g.camera.intrinsics.D == (0.1, -0.05, 0.0, 0.0, 0.0)
     assert g.camera.intrinsics.fy is None

@@ -44,9 +44,7 @@ def test_crop_points_is_idempotent_and_inside() -> None:
 def test_object_cloud_keeps_every_object_point(make_scene: Callable) -> None:
     scene = make_scene()
     box = object_box(scene)
-    table = estimate_table_plane(
-        depth_to_points(scene.depth_m, scene.intrinsics).points, frame="camera_optical"
-    )
+    table = estimate_table_plane(depth_to_points(scene.depth_m, scene.intrinsics).points, frame="camera_optical")
     cloud = crop_object_cloud(
         scene.depth_m, scene.intrinsics, T_camera_box=scene.T_camera_object, box=box, table=table, config=RAW
     )
@@ -168,17 +166,11 @@ def test_icp_refines_a_perturbed_object_pose(make_scene: Callable) -> None:
     F = np.asarray(mesh.triangles)
     # observed: the object's points in the camera frame; the truth is T_camera_object
     box = object_box(scene)
-    cloud = crop_object_cloud(
-        scene.depth_m, scene.intrinsics, T_camera_box=scene.T_camera_object, box=box, config=RAW
-    )
+    cloud = crop_object_cloud(scene.depth_m, scene.intrinsics, T_camera_box=scene.T_camera_object, box=box, config=RAW)
     P_cam = scene.T_camera_object.apply(cloud.points_m)
-    guess = scene.T_camera_object @ RigidTransform.from_rotvec(
-        np.deg2rad([2.0, -3.0, 1.5]), [0.004, -0.003, 0.002]
-    )
+    guess = scene.T_camera_object @ RigidTransform.from_rotvec(np.deg2rad([2.0, -3.0, 1.5]), [0.004, -0.003, 0.002])
     res = refine_object_pose(P_cam, guess, V, F, max_correspondence_m=0.02)
     assert res.T_frame_object.distance_to(scene.T_camera_object) < 1.5e-3
-    assert (
-        res.T_frame_object.distance_to(scene.T_camera_object) < guess.distance_to(scene.T_camera_object) / 2
-    )
+    assert res.T_frame_object.distance_to(scene.T_camera_object) < guess.distance_to(scene.T_camera_object) / 2
     assert np.rad2deg(res.T_frame_object.angle_to(scene.T_camera_object)) < 1.0
     assert res.fitness > 0.9

@@ -33,17 +33,13 @@ def simulate(setup: str, seed: int, n: int = 30):
     rng = np.random.default_rng(seed)
     X = RigidTransform(Rotation.from_euler("xyz", [170, -20, 95], degrees=True), np.array([0.6, -0.4, 0.9]))
     if setup == "eye_in_hand":
-        X = RigidTransform(
-            Rotation.from_euler("xyz", [5, -10, 90], degrees=True), np.array([0.03, -0.05, 0.08])
-        )
+        X = RigidTransform(Rotation.from_euler("xyz", [5, -10, 90], degrees=True), np.array([0.03, -0.05, 0.08]))
     Y = RigidTransform(Rotation.from_euler("xyz", [10, 5, -30], degrees=True), np.array([0.02, 0.01, 0.12]))
     if setup == "eye_in_hand":
         Y = RigidTransform(Rotation.from_euler("xyz", [180, 0, 20], degrees=True), np.array([0.6, 0.1, 0.0]))
     A = poses(rng, n)  # T_base_gripper
-    if setup == "eye_in_hand":
-        B = [X.inverse() @ a.inverse() @ Y for a in A]  # T_camera_target = X^-1 A^-1 Y
-    else:
-        B = [X.inverse() @ a @ Y for a in A]  # T_camera_target = X^-1 A Y
+    # T_camera_target = X^-1 A^-1 Y (eye-in-hand), X^-1 A Y (eye-to-hand)
+    B = [X.inverse() @ (a.inverse() if setup == "eye_in_hand" else a) @ Y for a in A]
     A_n = [noisy(a, rng, 0.01, 0.05e-3) for a in A]
     B_n = [noisy(b, rng, 0.05, 0.2e-3) for b in B]
     return X, Y, A_n, B_n

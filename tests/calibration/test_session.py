@@ -49,13 +49,9 @@ def test_session_object_cloud_and_reaction_force(make_scene: Callable) -> None:
     scene = make_scene()
     T_table_camera = scene.T_camera_table.inverse()
     T_table_object = T_table_camera @ scene.T_camera_object
-    T_gripper_object = RigidTransform(
-        Rotation.from_euler("z", [[90.0]], degrees=True)[0], np.array([0.05, 0, 0])
-    )
+    T_gripper_object = RigidTransform(Rotation.from_euler("z", [[90.0]], degrees=True)[0], np.array([0.05, 0, 0]))
     T_table_gripper = T_table_object @ T_gripper_object.inverse()
-    T_gripper_ft = RigidTransform(
-        Rotation.from_euler("x", [[180.0]], degrees=True)[0], np.array([0, 0, -0.02])
-    )
+    T_gripper_ft = RigidTransform(Rotation.from_euler("x", [[180.0]], degrees=True)[0], np.array([0, 0, -0.02]))
     cal = CalibrationFile(
         object=ObjectSection("gripper", T_gripper_object, name="ellipsoid"),
         ft=FTCalibration(bias_force_N=np.array([0.5, 0.0, -1.0]), bias_torque_Nm=np.zeros(3), frame="ft"),

@@ -81,9 +81,7 @@ def test_tf_chain_and_reverse_against_hand_values() -> None:
     np.testing.assert_allclose(R.matrix, np.linalg.inv(M["base_arm"] @ M["arm_grip"]), atol=1e-12)
     # across branches: camera <- gripper
     C = buf.lookup("camera", "gripper", 0)
-    np.testing.assert_allclose(
-        C.matrix, np.linalg.inv(M["base_cam"]) @ M["base_arm"] @ M["arm_grip"], atol=1e-12
-    )
+    np.testing.assert_allclose(C.matrix, np.linalg.inv(M["base_cam"]) @ M["base_arm"] @ M["arm_grip"], atol=1e-12)
     np.testing.assert_allclose(C.apply([0.0, 0.0, 0.0]), [1.0, 0.2 - 0.3, 1.5 - 0.5], atol=1e-12)
     assert buf.root_of("gripper") == "base"
     np.testing.assert_allclose(buf.lookup("arm", "arm", 0).matrix, np.eye(4))
@@ -130,9 +128,7 @@ def test_tf_errors_name_both_frames() -> None:
 
 def test_tf_error_outside_the_buffered_time_range() -> None:
     buf, _ = _hand_tree()
-    with pytest.raises(
-        TFError, match=r"base <- gripper at stamp 2000000000 ns.*base -> arm.*\[0, 1000000000\]"
-    ):
+    with pytest.raises(TFError, match=r"base <- gripper at stamp 2000000000 ns.*base -> arm.*\[0, 1000000000\]"):
         buf.lookup("base", "gripper", 2_000_000_000)
     with pytest.raises(TFError, match="at stamp -1 ns"):
         buf.lookup("base", "gripper", -1)

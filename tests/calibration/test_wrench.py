@@ -34,18 +34,14 @@ ORIENTATIONS = Rotation.from_euler(
 )
 
 
-def wrench_at(
-    rot: Rotation, rng: np.random.Generator, n: int, *, noise_N: float = 0.05, noise_Nm: float = 0.003
-):
+def wrench_at(rot: Rotation, rng: np.random.Generator, n: int, *, noise_N: float = 0.05, noise_Nm: float = 0.003):
     g_s = rot.inv().apply(np.array([0.0, 0.0, -G]))
     f = F0 + MASS * g_s
     t = T0 + np.cross(COM, MASS * g_s)
     return f + rng.normal(0, noise_N, (n, 3)), t + rng.normal(0, noise_Nm, (n, 3))
 
 
-def synthetic_stream(
-    rots: Rotation, *, rate_hz: int = 200, hold_s: float = 1.5, move_s: float = 1.0, seed: int = 0
-):
+def synthetic_stream(rots: Rotation, *, rate_hz: int = 200, hold_s: float = 1.5, move_s: float = 1.0, seed: int = 0):
     """A log: hold each orientation, then move (slerp) to the next; a contact-free payload with noise."""
     rng = np.random.default_rng(seed)
     dt = 1e9 / rate_hz

@@ -1,0 +1,141 @@
+"""``virdo-est calibrate ...`` end to end on tiny logs written here (rosbag2 + MCAP storage via rosbags)."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from calibration import CalibrationFile, RigidTransform
+from calibration.handeye import POSE_PAIR_COLUMNS
+from replay.cli import main
+from replay.sinks.rosmsg import header_dict, serialize, typestore
+
+G = 9.80665
+MASS, COM = 0.6, np.array([0.01, 0.0, 0.08])
+F0, T0 = np.array([0.4, -1.1, 2.0]), np.array([0.02, 0.01, -0.03])
+T_START = 1_700_000_000_000_000_000
+
+
+def _vec(v: Any) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _tf(stamp: int, parent: str, child: str, T: RigidTransform) -> dict[str, Any]:
+    q = T.quaternion_xyzw
+    return {
+        "header": header_dict(stamp, parent),
+        "child_frame_id": child,
+        "transform": {"translation": _vec(T.translation), "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}},
+    }
+
+
+def write_ft_log(path: Path, rots: Rotation, *, seed: int = 0) -> Path:
+    """world -> flange (dynamic TF) -> ft_sensor (static), wrench at 100 Hz: hold each orientation 1.5 s."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    rng = np.random.default_rng(seed)
+    ts = typestore(2)
+    msgs: list[tuple[str, str, int, dict[str, Any]]] = []
+    flange_ft = RigidTransform(Rotation.identity(), np.array([0.0, 0.0, 0.04]))
+    msgs.append(
+        (
+            "/tf_static",
+            "tf2_msgs/msg/TFMessage",
+            T_START,
+            {"transforms": [_tf(T_START, "flange", "ft_sensor", flange_ft)]},
+        )
+    )
+    t = T_START
+    for i in range(len(rots)):
+        path_rots = [rots[i]] * 150
+        if i + 1 < len(rots):
+            rel = (rots[i].inv() * rots[i + 1]).as_rotvec()
+            path_rots += [rots[i] * Rotation.from_rotvec(rel * k / 80) for k in range(1, 81)]
+        for k, r in enumerate(path_rots):
+            t += 10_000_000
+            moving = k >= 150
+            g_s = r.inv().apply([0.0, 0.0, -G])
+            f = F0 + MASS * g_s + rng.normal(0, 0.5 if moving else 0.04, 3)
+            tq = T0 + np.cross(COM, MASS * g_s) + rng.normal(0, 0.002, 3)
+            if k % 2 == 0:
+                pose = RigidTransform(r, np.array([0.4, 0, 0.6]))
+                msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t, {"transforms": [_tf(t, "world", "flange", pose)]}))
+            wrench = {"header": header_dict(t, "ft_sensor"), "wrench": {"force": _vec(f), "torque": _vec(tq)}}
+            msgs.append(("/ft/wrench", "geometry_msgs/msg/WrenchStamped", t + 1000, wrench))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns: dict[str, Any] = {}
+        for topic, typ, t_ns, data in msgs:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ, typestore=ts)
+            w.write(conns[topic], t_ns, serialize(ts, typ, data, ros_version=2))
+    return path
+
+
+ROTS = Rotation.from_euler(
+    "xyz", [[0, 0, 0], [180, 0, 0], [90, 0, 0], [-90, 0, 0], [0, 90, 0], [0, -90, 0], [40, 30, 0]], degrees=True
+)
+
+
+def test_calibrate_ft_writes_the_ft_table(tmp_path: Path) -> None:
+    log = write_ft_log(tmp_path / "ft_log", ROTS)
+    out = tmp_path / "calib.toml"
+    # an existing table survives
+    out.write_text('[crop]\nframe = "gripper"\ncenter_m = [0, 0, 0]\nhalf_extent_m = [0.1, 0.1, 0.1]\n')
+    res = CliRunner().invoke(main, ["calibrate", "ft", str(log), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "7 static segments" in res.output
+    doc = tomllib.loads(out.read_text())
+    ft = doc["ft"]
+    assert set(ft) >= {"bias_force_N", "bias_torque_Nm", "mass_kg", "com_m", "frame", "n_segments"}
+    assert ft["frame"] == "ft_sensor"
+    assert ft["gravity_frame"] == "world"
+    assert ft["n_segments"] == 7
+    assert abs(ft["mass_kg"] - MASS) / MASS < 0.01
+    assert np.max(np.abs(np.array(ft["bias_force_N"]) - F0)) < 0.02
+    assert np.linalg.norm(np.array(ft["com_m"]) - COM) < 0.003
+    assert "crop" in doc
+    assert CalibrationFile.load(out).ft is not None
+
+
+def test_calibrate_ft_with_two_orientations_fails_in_one_line(tmp_path: Path) -> None:
+    log = write_ft_log(tmp_path / "ft2", ROTS[:2])
+    out = tmp_path / "calib.toml"
+    res = CliRunner().invoke(main, ["calibrate", "ft", str(log), "--out", str(out)])
+    assert res.exit_code == 1
+    assert "found 2: record 4 more" in res.output
+    assert "Traceback" not in res.output
+    assert not out.exists()
+    res = CliRunner().invoke(main, ["calibrate", "ft", str(log), "--wrench-topic", "/nope", "--out", str(out)])
+    assert res.exit_code == 1
+    assert "/nope" in res.output
+
+
+def test_calibrate_hand_eye_from_csv(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    X = RigidTransform(Rotation.from_euler("xyz", [170, -20, 95], degrees=True), np.array([0.6, -0.4, 0.9]))
+    Y = RigidTransform(Rotation.from_euler("xyz", [10, 5, -30], degrees=True), np.array([0.02, 0.01, 0.12]))
+    rows = [",".join(POSE_PAIR_COLUMNS)]
+    for _ in range(20):
+        A = RigidTransform(
+            Rotation.from_rotvec(rng.uniform(-0.6, 0.6, 3)), np.array([0.5, 0, 0.4]) + rng.uniform(-0.1, 0.1, 3)
+        )
+        B = X.inverse() @ A @ Y
+        rows.append(
+            ",".join(repr(float(v)) for v in [*A.translation, *A.quaternion_xyzw, *B.translation, *B.quaternion_xyzw])
+        )
+    csv = tmp_path / "pairs.csv"
+    csv.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "calib.toml"
+    res = CliRunner().invoke(main, ["calibrate", "hand-eye", str(csv), "--base-frame", "base_link",
+                                    "--camera-frame", "cam", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    ex = CalibrationFile.load(out).extrinsics
+    assert ex is not None
+    assert (ex.parent, ex.child, ex.setup, ex.n_pairs) == ("base_link", "cam", "eye_to_hand", 20)
+    assert ex.transform.distance_to(X) < 1e-6
+    assert ex.transform.angle_to(X) < 1e-6
