@@ -284,8 +284,7 @@ def _queries(arrays: Mapping[str, np.ndarray], where: str) -> tuple[np.ndarray, 
     on = _array(arrays, "query_on_surface", where, ndim=1)
     if not (len(q) == len(s) == len(on)):
         raise DatasetError(
-            f"{where}: query_points, query_sdf and query_on_surface differ in length "
-            f"({len(q)}, {len(s)}, {len(on)})"
+            f"{where}: query_points, query_sdf and query_on_surface differ in length ({len(q)}, {len(s)}, {len(on)})"
         )
     if on.dtype != np.bool_:
         raise DatasetError(f"{where}: query_on_surface must be bool, got {on.dtype}")
@@ -314,9 +313,7 @@ def _check_normalisation(model: VirdoModel, obj: Any, idx: int, rtol: float) -> 
     c_ds = np.asarray(obj.center_m, dtype=np.float64).reshape(-1)
     s_ds = float(obj.scale_m)
     tol = rtol * max(s_ds, 1e-12)
-    if c_ds.shape != (3,) or not (
-        abs(info.scale_m - s_ds) <= tol and np.all(np.abs(info.center_m - c_ds) <= tol)
-    ):
+    if c_ds.shape != (3,) or not (abs(info.scale_m - s_ds) <= tol and np.all(np.abs(info.center_m - c_ds) <= tol)):
         raise DatasetError(
             f"object {obj.name!r}: the model's normalisation (center_m {info.center_m.tolist()}, scale_m "
             f"{info.scale_m}) differs from the dataset's (center_m {c_ds.tolist()}, scale_m {s_ds}); "
@@ -496,9 +493,7 @@ def evaluate(
             theta_d, _ = _deform_params(model, arrays, idx, where)
             theta_o = theta_o_of[obj.name]
 
-            def f_def(
-                p: torch.Tensor, th_o: HypoParams = theta_o, th_d: HypoParams = theta_d
-            ) -> torch.Tensor:
+            def f_def(p: torch.Tensor, th_o: HypoParams = theta_o, th_d: HypoParams = theta_d) -> torch.Tensor:
                 return model.sdf_deformed(p.unsqueeze(0), th_o, th_d)[0]
 
             nodes_nom = nominal_nodes[obj.name]
@@ -674,9 +669,7 @@ def interpolate(
     out = Path(out_dir)
     stem = f"interp_{obj.name}_{int(bc_a.bc)}_{int(bc_b.bc)}"
     nominal = obj.nominal()
-    nodes = _array(
-        nominal, "surface_nodes", f"dataset object {obj.name!r} nominal.npz", ndim=2, shape_tail=(3,)
-    )
+    nodes = _array(nominal, "surface_nodes", f"dataset object {obj.name!r} nominal.npz", ndim=2, shape_tail=(3,))
     nodes_t = torch.from_numpy(np.ascontiguousarray(nodes, dtype=np.float32)).unsqueeze(0)
     with torch.no_grad():
         theta_o = model.object_params(torch.tensor([idx]))

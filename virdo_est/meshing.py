@@ -169,9 +169,7 @@ def _call(sdf: SdfFn, pts: np.ndarray, chunk: int) -> np.ndarray:
         part = pts[start : start + chunk]
         val = np.asarray(sdf(part))
         if val.shape not in ((len(part),), (len(part), 1)):
-            raise MeshingError(
-                f"the SDF returned shape {val.shape} for {len(part)} points, expected ({len(part)},)"
-            )
+            raise MeshingError(f"the SDF returned shape {val.shape} for {len(part)} points, expected ({len(part)},)")
         val = val.reshape(-1).astype(np.float32, copy=False)
         if not np.isfinite(val).all():
             raise MeshingError("the SDF returned NaN or infinite values on the grid")
@@ -179,9 +177,7 @@ def _call(sdf: SdfFn, pts: np.ndarray, chunk: int) -> np.ndarray:
     return out
 
 
-def _eval_indices(
-    sdf: SdfFn, idx: tuple[np.ndarray, ...], *, lo: float, step: float, chunk: int
-) -> np.ndarray:
+def _eval_indices(sdf: SdfFn, idx: tuple[np.ndarray, ...], *, lo: float, step: float, chunk: int) -> np.ndarray:
     """SDF at grid indices ``idx`` (three int arrays) of a grid with origin ``lo`` and spacing ``step``."""
     n = len(idx[0])
     out = np.empty(n, dtype=np.float32)

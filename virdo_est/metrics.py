@@ -100,9 +100,7 @@ def chamfer_distance(a: np.ndarray, b: np.ndarray, *, workers: int = 1) -> float
     Returns:
         ``mean_a min_b ‖a − b‖² + mean_b min_a ‖a − b‖²`` (normalised units²), symmetric in ``a`` and ``b``.
     """
-    return float(
-        nearest_sq_dists(a, b, workers=workers).mean() + nearest_sq_dists(b, a, workers=workers).mean()
-    )
+    return float(nearest_sq_dists(a, b, workers=workers).mean() + nearest_sq_dists(b, a, workers=workers).mean())
 
 
 @dataclass(frozen=True)
@@ -131,8 +129,7 @@ def l1_sdf(pred: np.ndarray, true: np.ndarray, on_surface: np.ndarray) -> L1Resu
     m = np.asarray(on_surface).reshape(-1)
     if not (p.shape == t.shape == m.shape):
         raise MetricsError(
-            f"l1_sdf: pred, true and on_surface must have the same length, "
-            f"got {p.shape}, {t.shape}, {m.shape}"
+            f"l1_sdf: pred, true and on_surface must have the same length, got {p.shape}, {t.shape}, {m.shape}"
         )
     if m.dtype != np.bool_:
         raise MetricsError(f"l1_sdf: on_surface must be a bool array, got dtype {m.dtype}")

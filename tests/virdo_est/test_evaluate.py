@@ -94,9 +94,7 @@ def make_dataset(names: tuple[str, ...] = ("ball",), scales: tuple[float, ...] =
     for name, scale in zip(names, scales, strict=True):
         g = rng.normal(size=(800, 3))
         nodes = R * g / np.linalg.norm(g, axis=1, keepdims=True)
-        objs.append(
-            FakeObject(name, np.array([0.1, 0.0, 0.02]), scale, sphere_arrays(np.zeros(3), rng, nodes=nodes))
-        )
+        objs.append(FakeObject(name, np.array([0.1, 0.0, 0.02]), scale, sphere_arrays(np.zeros(3), rng, nodes=nodes)))
         for bc, shift in SHIFTS.items():
             split = "test" if bc >= 2 else "train"
             bcs.append(FakeBC(name, bc, split, sphere_arrays(np.array(shift), rng, nodes=nodes)))
@@ -152,9 +150,7 @@ class AnalyticModel:
     def sdf_deformed(self, x: torch.Tensor, radius: float, T: torch.Tensor) -> torch.Tensor:
         return self.sdf_nominal(x - T[:, None, :], radius)  # s(x) = O(x + D(x)), D(x) = −T
 
-    def deformed_positions(
-        self, p: torch.Tensor, T: torch.Tensor, **_: object
-    ) -> tuple[torch.Tensor, Report]:
+    def deformed_positions(self, p: torch.Tensor, T: torch.Tensor, **_: object) -> tuple[torch.Tensor, Report]:
         return p + T[:, None, :], Report()
 
 
@@ -179,10 +175,7 @@ def fitted_tiny_model(dataset: FakeDataset):
         pointnet=PointNetConfig(tnet=False, shared=(16, 16)),
         profile_name="tiny",
     )
-    objs = [
-        ObjectInfo(o.name, o.center_m, o.scale_m, np.zeros((3, 3)), np.array([[0, 1, 2]]))
-        for o in dataset.objects
-    ]
+    objs = [ObjectInfo(o.name, o.center_m, o.scale_m, np.zeros((3, 3)), np.array([[0, 1, 2]])) for o in dataset.objects]
     model = VirdoModel(cfg, objs)
     params = list(model.object_codes.parameters()) + list(model.object_hyper.parameters())
     opt = torch.optim.Adam(params, lr=3e-3)

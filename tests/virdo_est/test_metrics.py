@@ -134,10 +134,7 @@ def test_shape_metrics_scales_to_metres():
         "l1_off_m",
         "correspondence_err_m",
     ]
-    assert (
-        "correspondence_err_m"
-        not in metrics.shape_metrics(rec, gt, sdf_pred, sdf_true, on, scale_m=scale).to_dict()
-    )
+    assert "correspondence_err_m" not in metrics.shape_metrics(rec, gt, sdf_pred, sdf_true, on, scale_m=scale).to_dict()
     none = metrics.shape_metrics(None, gt, sdf_pred, sdf_true, on, scale_m=scale)
     assert none.cd is None
     assert none.cd_m2 is None
