@@ -81,6 +81,11 @@ class RosbagsSource(LogSource):
             reader.open()
         return reader
 
+    @property
+    def anyreader(self) -> AnyReader:
+        """The open ``rosbags`` reader (for byte-for-byte copying by the annotator)."""
+        return self._reader
+
     def close(self) -> None:
         if not getattr(self, "_closed", True):
             self._closed = True

@@ -1,0 +1,5 @@
+# RGBA colour, each channel in [0, 1]
+float64 r
+float64 g
+float64 b
+float64 a

@@ -1,0 +1,4 @@
+# A box centred on its pose
+geometry_msgs/Pose pose
+geometry_msgs/Vector3 size
+foxglove_msgs/Color color

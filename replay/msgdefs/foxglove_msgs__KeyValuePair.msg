@@ -1,0 +1,3 @@
+# One metadata entry
+string key
+string value

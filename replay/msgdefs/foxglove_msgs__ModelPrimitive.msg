@@ -1,0 +1,8 @@
+# A 3D model given by URL or by embedded bytes (e.g. model/gltf-binary)
+geometry_msgs/Pose pose
+geometry_msgs/Vector3 scale
+foxglove_msgs/Color color
+bool override_color
+string url
+string media_type
+uint8[] data

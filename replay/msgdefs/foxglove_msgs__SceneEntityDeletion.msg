@@ -1,0 +1,6 @@
+# Removes one entity (MATCHING_ID) or all entities (ALL) older than timestamp
+uint8 MATCHING_ID=0
+uint8 ALL=1
+builtin_interfaces/Time timestamp
+uint8 type
+string id

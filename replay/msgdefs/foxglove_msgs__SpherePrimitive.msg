@@ -1,0 +1,4 @@
+# An ellipsoid centred on its pose
+geometry_msgs/Pose pose
+geometry_msgs/Vector3 size
+foxglove_msgs/Color color

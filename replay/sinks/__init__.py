@@ -1,0 +1,141 @@
+"""Output sinks: the annotated log (:class:`McapAnnotator`) and the Rerun recording (:class:`RerunSink`).
+
+Both take a stream of :class:`FrameOutput` records (one per replayed frame, built by the pipeline from a
+:class:`~replay.records.Frame` and a ``ShapeEstimate``), in non-decreasing ``log_time_ns`` order, and both
+write atomically: everything goes to a temporary file in the output's directory, renamed onto the output
+path only when the ``with`` block exits cleanly, so an interrupted run leaves no file that looks complete.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from replay.errors import ReplayError
+
+if TYPE_CHECKING:
+    from replay.sinks.mcap_sink import McapAnnotator
+    from replay.sinks.rerun_sink import RerunSink
+
+__all__ = ["FrameOutput", "McapAnnotator", "RerunSink", "deflection_colors"]
+
+
+def _arr(name: str, value: object, shape: tuple[int | None, ...], dtype: type, index: int) -> NDArray[Any]:
+    a: NDArray[Any] = np.asarray(value, dtype=dtype)
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ReplayError(f"FrameOutput {index}: {name} has shape {a.shape}, expected {want}")
+    return a
+
+
+@dataclass(frozen=True)
+class FrameOutput:
+    """One replayed frame's estimate, as the sinks write it.
+
+    Times: ``log_time_ns`` is the log time of the frame's depth image (the annotated log writes every
+    estimate message at exactly this log time), ``stamp_ns`` the frame's aligned stamp (header clock).
+    Geometry is in ``frame_id``, the object frame, metres: ``vertices_m`` (V, 3) float32 deformed mesh
+    vertices, ``faces`` (F, 3) int32 (same topology every frame), ``deflection_m`` (V, 3) float32 per-vertex
+    displacement from the nominal shape (nominal = vertices - deflection), ``tip_deflection_m`` (3,).
+    Latent state: ``latent`` (k,) float64, ``latent_cov`` (k, k) float64; solver: ``status`` (name),
+    ``flagged``, ``reason``, ``residual`` (metres, mean |SDF|), ``iterations``.
+    Wrench: the compensated contact wrench used, ``wrench_force_N`` (3,), ``wrench_torque_Nm`` (3,) in
+    ``wrench_frame_id`` (None when the frame had no F/T).
+    Optional, for the Rerun view: ``cloud_m`` (N, 3) float32 cropped object cloud in ``frame_id``;
+    ``depth_m`` (H, W) float32 metres with ``K`` (3, 3) intrinsics and ``camera_frame_id``;
+    ``T_world_object`` and ``T_world_camera`` (4, 4) float64 poses in the world frame.
+    """
+
+    index: int
+    log_time_ns: int
+    stamp_ns: int
+    frame_id: str
+    vertices_m: NDArray[np.float32]
+    faces: NDArray[np.int32]
+    deflection_m: NDArray[np.float32]
+    latent: NDArray[np.float64]
+    latent_cov: NDArray[np.float64]
+    status: str
+    flagged: bool
+    residual: float
+    iterations: int
+    wrench_force_N: NDArray[np.float64] | None = None  # noqa: N815 (unit suffix, as in docs/interfaces.md)
+    wrench_torque_Nm: NDArray[np.float64] | None = None  # noqa: N815
+    wrench_frame_id: str = ""
+    tip_deflection_m: NDArray[np.float64] | None = None
+    reason: str = ""
+    cloud_m: NDArray[np.float32] | None = None
+    depth_m: NDArray[np.float32] | None = None
+    K: NDArray[np.float64] | None = None
+    camera_frame_id: str = ""
+    T_world_object: NDArray[np.float64] | None = None
+    T_world_camera: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        i = self.index
+        s = object.__setattr__
+        s(self, "vertices_m", _arr("vertices_m", self.vertices_m, (None, 3), np.float32, i))
+        s(self, "faces", _arr("faces", self.faces, (None, 3), np.int32, i))
+        v = self.vertices_m.shape[0]
+        s(self, "deflection_m", _arr("deflection_m", self.deflection_m, (v, 3), np.float32, i))
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= v):
+            raise ReplayError(f"FrameOutput {i}: faces index outside the {v} vertices")
+        s(self, "latent", _arr("latent", self.latent, (None,), np.float64, i))
+        k = self.latent.shape[0]
+        s(self, "latent_cov", _arr("latent_cov", self.latent_cov, (k, k), np.float64, i))
+        for name in ("wrench_force_N", "wrench_torque_Nm", "tip_deflection_m"):
+            if getattr(self, name) is not None:
+                s(self, name, _arr(name, getattr(self, name), (3,), np.float64, i))
+        if (self.wrench_force_N is None) != (self.wrench_torque_Nm is None):
+            raise ReplayError(f"FrameOutput {i}: give both wrench_force_N and wrench_torque_Nm, or neither")
+        if self.cloud_m is not None:
+            s(self, "cloud_m", _arr("cloud_m", self.cloud_m, (None, 3), np.float32, i))
+        if self.depth_m is not None:
+            s(self, "depth_m", _arr("depth_m", self.depth_m, (None, None), np.float32, i))
+        if self.K is not None:
+            s(self, "K", _arr("K", self.K, (3, 3), np.float64, i))
+        for name in ("T_world_object", "T_world_camera"):
+            if getattr(self, name) is not None:
+                s(self, name, _arr(name, getattr(self, name), (4, 4), np.float64, i))
+        if self.log_time_ns < 0:
+            raise ReplayError(f"FrameOutput {i}: log_time_ns {self.log_time_ns} is negative")
+
+    @property
+    def deflection_norm_m(self) -> NDArray[np.float32]:
+        """(V,) float32 metres: per-vertex deflection magnitude."""
+        return np.linalg.norm(self.deflection_m, axis=1).astype(np.float32)
+
+    @property
+    def tip(self) -> NDArray[np.float64]:
+        """``tip_deflection_m``, or the largest vertex deflection when not given, (3,) metres."""
+        if self.tip_deflection_m is not None:
+            return self.tip_deflection_m
+        if self.deflection_m.shape[0] == 0:
+            return np.zeros(3)
+        return self.deflection_m[int(np.argmax(self.deflection_norm_m))].astype(np.float64)
+
+
+def deflection_colors(magnitude_m: NDArray[np.floating], *, scale_m: float) -> NDArray[np.uint8]:
+    """(V, 4) RGBA uint8 colours for deflection magnitudes: blue (0) through green to red (>= ``scale_m``)."""
+    x = np.clip(np.asarray(magnitude_m, dtype=np.float64) / max(scale_m, 1e-12), 0.0, 1.0)
+    r = np.clip(2.0 * x - 0.5, 0.0, 1.0)
+    g = np.clip(1.5 - np.abs(4.0 * x - 2.0), 0.0, 1.0)
+    b = np.clip(1.5 - 2.0 * x, 0.0, 1.0)
+    rgba = np.stack([r, g, b, np.ones_like(x)], axis=-1)
+    return np.round(rgba * 255.0).astype(np.uint8)
+
+
+def __getattr__(name: str) -> object:
+    # the sinks import mcap/rosbags and rerun: load them only when asked for
+    if name == "McapAnnotator":
+        from replay.sinks.mcap_sink import McapAnnotator
+
+        return McapAnnotator
+    if name == "RerunSink":
+        from replay.sinks.rerun_sink import RerunSink
+
+        return RerunSink
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,529 @@
+"""The annotated log: every input message copied through byte for byte, plus ``/virdo_est/*`` topics.
+
+Output format by input (this paragraph is meant for the README):
+
+    The annotated log keeps the input's encoding family. A ROS 2 input (an ``.mcap`` with the ``ros2``
+    profile, a rosbag2 directory with sqlite3 or MCAP storage) gives an MCAP file with the ``ros2`` profile:
+    every input message copied byte for byte (same topics, schemas, message encodings, channel metadata,
+    log and publish times, sequence numbers; attachments and metadata records too), and the estimates as
+    ROS 2 CDR messages with their ``ros2msg`` definitions embedded, so rosbags, mcap-ros2-support, ``ros2
+    bag``, Foxglove and Rerun's MCAP importer read it. A ROS 1 ``.bag`` input gives a ROS 1 bag when the
+    output name ends in ``.bag`` (read by ``rosbag``, ``rqt_bag``, rosbags and Foxglove: the ROS 1 route)
+    and otherwise an MCAP file with the ``ros1`` profile (``ros1msg`` schemas, ROS 1 serialisation; read by
+    Foxglove and the ``mcap`` tools). Estimate topics (``<prefix>`` = ``/virdo_est``):
+
+    - ``<prefix>/surface``: ``sensor_msgs/PointCloud2``, the estimated surface vertices in the object frame
+      with float32 fields x, y, z, dx, dy, dz (deflection vector, m) and deflection (its norm, m);
+    - ``<prefix>/mesh``: ``foxglove_msgs/SceneUpdate``, one entity with a ``TriangleListPrimitive``
+      (indexed triangles, per-vertex colours by deflection) replaced every frame;
+    - ``<prefix>/wrench``: ``geometry_msgs/WrenchStamped``, the compensated contact wrench used;
+    - ``<prefix>/state``: ``virdo_est_msgs/LatentState``, latent code, covariance (row-major), solver
+      status, flag, residual, iterations, tip deflection.
+
+    Every estimate message has the log time of the depth image it was estimated from, and its header stamp
+    is that frame's stamp.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from importlib import resources
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Self
+
+import numpy as np
+from rosbags.interfaces import MessageDefinitionFormat
+from rosbags.typesys import get_types_from_msg
+from rosbags.typesys.store import Typestore
+
+from replay.errors import LogReadError, ReplayError
+from replay.sinks import FrameOutput, deflection_colors
+from replay.sinks.rosmsg import build_message, header_dict, time_dict, typestore
+from replay.sources import detect_format
+from replay.sources.base import one_line, wrap_errors
+
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+SCENE_UPDATE = "foxglove_msgs/msg/SceneUpdate"
+WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+LATENT_STATE = "virdo_est_msgs/msg/LatentState"
+
+_SURFACE_FIELDS = ("x", "y", "z", "dx", "dy", "dz", "deflection")
+_SURFACE_DTYPE = np.dtype([(n, "<f4") for n in _SURFACE_FIELDS])
+
+
+def register_msgdefs(ts: Typestore) -> Typestore:
+    """Add the embedded ``foxglove_msgs`` and ``virdo_est_msgs`` definitions (``replay/msgdefs``) to ``ts``."""
+    types: dict[str, Any] = {}
+    for entry in sorted(resources.files("replay").joinpath("msgdefs").iterdir(), key=lambda e: e.name):
+        if not entry.name.endswith(".msg"):
+            continue
+        pkg, name = entry.name.removesuffix(".msg").split("__")
+        types.update(get_types_from_msg(entry.read_text(), f"{pkg}/msg/{name}"))
+    ts.register(types)
+    return ts
+
+
+def _ros1_name(typename: str) -> str:
+    return typename.replace("/msg/", "/")
+
+
+class _Encoder:
+    """Serialises one :class:`FrameOutput` into the estimate topics' messages."""
+
+    def __init__(self, ros_version: int, prefix: str, deflection_scale_m: float | None) -> None:
+        self.ros_version = ros_version
+        self.ts = register_msgdefs(typestore(ros_version))
+        self.prefix = prefix.rstrip("/")
+        self.scale = deflection_scale_m
+        self.topics = {
+            f"{self.prefix}/surface": POINT_CLOUD2,
+            f"{self.prefix}/mesh": SCENE_UPDATE,
+            f"{self.prefix}/wrench": WRENCH_STAMPED,
+            f"{self.prefix}/state": LATENT_STATE,
+        }
+        T = self.ts.types
+        self._Point = T["geometry_msgs/msg/Point"]
+        self._Color = T["foxglove_msgs/msg/Color"]
+
+    def msgdef(self, typename: str) -> tuple[str, str]:
+        """(definition text, md5) in this encoding family."""
+        text, md5 = self.ts.generate_msgdef(typename, ros_version=self.ros_version)
+        return text, md5
+
+    def schema_name(self, typename: str) -> str:
+        return typename if self.ros_version == 2 else _ros1_name(typename)
+
+    def _ser(self, typename: str, data: dict[str, Any]) -> bytes:
+        msg = build_message(self.ts, typename, data)
+        raw = self.ts.serialize_cdr(msg, typename) if self.ros_version == 2 else self.ts.serialize_ros1(msg, typename)
+        return bytes(raw)
+
+    def encode(self, out: FrameOutput) -> list[tuple[str, bytes]]:
+        """(topic, serialized bytes) of every estimate message of one frame."""
+        p = self.prefix
+        header = header_dict(out.stamp_ns, out.frame_id)
+        mag = out.deflection_norm_m
+        n = out.vertices_m.shape[0]
+        cloud = np.empty(n, dtype=_SURFACE_DTYPE)
+        for k, c in enumerate("xyz"):
+            cloud[c] = out.vertices_m[:, k]
+            cloud["d" + c] = out.deflection_m[:, k]
+        cloud["deflection"] = mag
+        msgs = [
+            (
+                f"{p}/surface",
+                self._ser(
+                    POINT_CLOUD2,
+                    {
+                        "header": header,
+                        "height": 1,
+                        "width": n,
+                        "fields": [
+                            {"name": name, "offset": 4 * k, "datatype": 7, "count": 1}
+                            for k, name in enumerate(_SURFACE_FIELDS)
+                        ],
+                        "is_bigendian": False,
+                        "point_step": _SURFACE_DTYPE.itemsize,
+                        "row_step": _SURFACE_DTYPE.itemsize * n,
+                        "data": cloud.tobytes(),
+                        "is_dense": bool(np.isfinite(out.vertices_m).all()),
+                    },
+                ),
+            )
+        ]
+        scale = self.scale if self.scale is not None else max(float(mag.max(initial=0.0)), 1e-6)
+        rgba = deflection_colors(mag, scale_m=scale).astype(np.float64) / 255.0
+        P, C = self._Point, self._Color
+        identity = {
+            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        }
+        entity = {
+            "timestamp": time_dict(out.stamp_ns),
+            "frame_id": out.frame_id,
+            "id": "virdo_est/mesh",
+            "lifetime": {"sec": 0, "nanosec": 0},
+            "frame_locked": True,
+            "metadata": [
+                {"key": "status", "value": out.status},
+                {"key": "frame_index", "value": str(out.index)},
+            ],
+            "arrows": [],
+            "cubes": [],
+            "spheres": [],
+            "cylinders": [],
+            "lines": [],
+            "triangles": [
+                {
+                    "pose": identity,
+                    "points": [P(x=x, y=y, z=z) for x, y, z in out.vertices_m.astype(np.float64).tolist()],
+                    "color": {"r": 0.6, "g": 0.6, "b": 0.6, "a": 1.0},
+                    "colors": [C(r=r, g=g, b=b, a=a) for r, g, b, a in rgba.tolist()],
+                    "indices": out.faces.astype(np.uint32).ravel(),
+                }
+            ],
+            "texts": [],
+            "models": [],
+        }
+        msgs.append((f"{p}/mesh", self._ser(SCENE_UPDATE, {"deletions": [], "entities": [entity]})))
+        if out.wrench_force_N is not None and out.wrench_torque_Nm is not None:
+            f, t = out.wrench_force_N, out.wrench_torque_Nm
+            msgs.append(
+                (
+                    f"{p}/wrench",
+                    self._ser(
+                        WRENCH_STAMPED,
+                        {
+                            "header": header_dict(out.stamp_ns, out.wrench_frame_id),
+                            "wrench": {
+                                "force": dict(zip("xyz", map(float, f), strict=True)),
+                                "torque": dict(zip("xyz", map(float, t), strict=True)),
+                            },
+                        },
+                    ),
+                )
+            )
+        tip = out.tip
+        msgs.append(
+            (
+                f"{p}/state",
+                self._ser(
+                    LATENT_STATE,
+                    {
+                        "header": header,
+                        "frame_index": out.index,
+                        "dim": out.latent.shape[0],
+                        "latent": out.latent,
+                        "latent_covariance": out.latent_cov.ravel(),
+                        "status": out.status,
+                        "flagged": out.flagged,
+                        "reason": out.reason,
+                        "residual": float(out.residual),
+                        "iterations": int(out.iterations),
+                        "tip_deflection": dict(zip("xyz", map(float, tip), strict=True)),
+                        "max_deflection": float(mag.max(initial=0.0)),
+                    },
+                ),
+            )
+        )
+        return msgs
+
+
+class McapAnnotator:
+    """Copy a log through and add the estimates (see the module docstring for formats and topics).
+
+    Use as a context manager; call :meth:`write` once per frame in non-decreasing ``log_time_ns`` order.
+    The output appears at ``output_path`` only when the block exits without an exception.
+
+    ``topic_prefix``: namespace of the added topics; ``compression``: "zstd" | "lz4" | "none" for MCAP chunks
+    (a ROS 1 bag uses lz4 for "zstd"/"lz4"); ``deflection_scale_m``: deflection (m) shown red in the mesh
+    colours (None: each frame's largest).
+    """
+
+    def __init__(
+        self,
+        input_path: str | os.PathLike[str],
+        output_path: str | os.PathLike[str],
+        *,
+        topic_prefix: str = "/virdo_est",
+        compression: str = "zstd",
+        deflection_scale_m: float | None = None,
+    ) -> None:
+        self.input_path = Path(input_path)
+        self.output_path = Path(output_path)
+        if compression not in ("zstd", "lz4", "none"):
+            raise ReplayError(f"MCAP compression {compression!r} is not zstd, lz4 or none")
+        if not topic_prefix.startswith("/") or topic_prefix.rstrip("/") == "":
+            raise ReplayError(f"topic prefix {topic_prefix!r} must be an absolute namespace such as /virdo_est")
+        self.compression = compression
+        self.fmt, self.storage = detect_format(self.input_path)
+        with contextlib.suppress(OSError):
+            if self.output_path.exists() and self.output_path.resolve() == self.input_path.resolve():
+                raise ReplayError(f"{self.output_path}: the output would overwrite the input log")
+        if self.fmt == "ros1":
+            self.output_format = "ros1-bag" if self.output_path.suffix == ".bag" else "mcap-ros1"
+        else:
+            self.output_format = "mcap-ros2"
+        self._prefix = topic_prefix
+        self._scale = deflection_scale_m
+        self.copied = 0
+        self.estimates = 0
+        self._last_log_time: int | None = None
+        self._open = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Self:
+        parent = self.output_path.parent
+        if not parent.is_dir():
+            raise ReplayError(f"{self.output_path}: the output directory {parent} does not exist")
+        self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{self.output_path.name}.", suffix=".partial", dir=parent))
+        self._tmp = self._tmpdir / self.output_path.name
+        try:
+            self._start()
+        except BaseException:
+            self._abort()
+            raise
+        self._open = True
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if not self._open:
+            return
+        self._open = False
+        if exc_type is not None:
+            self._abort()
+            return
+        try:
+            self._copy_until(None)
+            self._finish()
+            os.replace(self._tmp, self.output_path)
+        finally:
+            self._abort()
+
+    def _abort(self) -> None:
+        for closer in ("_close_input", "_close_output"):
+            fn = getattr(self, closer, None)
+            if fn is not None:
+                with contextlib.suppress(Exception):
+                    fn()
+        shutil.rmtree(getattr(self, "_tmpdir", ""), ignore_errors=True)
+
+    # ------------------------------------------------------------------ input
+    def _start(self) -> None:
+        ros_version = 1 if self.output_format != "mcap-ros2" else 2
+        if self.fmt == "mcap":
+            self._open_mcap_input()
+            ros_version = 1 if self._profile == "ros1" else 2
+        else:
+            self._open_rosbags_input()
+        self._enc = _Encoder(ros_version, self._prefix, self._scale)
+        clash = sorted(set(self._enc.topics) & self._input_topics)
+        if clash:
+            raise ReplayError(
+                f"{self.input_path}: already has topic {clash[0]}; choose another topic prefix for the estimates"
+            )
+        if self.output_format == "ros1-bag":
+            self._open_bag_output()
+        else:
+            self._open_mcap_output(ros_version)
+        self._pending: tuple[Any, int, int, int, bytes] | None = None
+
+    def _open_mcap_input(self) -> None:
+        from mcap.reader import make_reader
+
+        self._fin: IO[bytes] = self.input_path.open("rb")
+        self._close_input = self._fin.close
+        with wrap_errors(self.input_path, "cannot read MCAP"):
+            self._reader = make_reader(self._fin, validate_crcs=True)
+            header = self._reader.get_header()
+            self._profile = header.profile
+            self._summary = self._reader.get_summary()
+            self._attachments = list(self._reader.iter_attachments()) if self._summary is not None else []
+            self._metadata = list(self._reader.iter_metadata()) if self._summary is not None else []
+        self._input_topics = {c.topic for c in self._summary.channels.values()} if self._summary else set()
+
+        def messages() -> Iterator[tuple[Any, int, int, int, bytes]]:
+            for schema, channel, message in self._reader.iter_messages():
+                yield (
+                    (schema, channel),
+                    int(message.log_time),
+                    int(message.publish_time),
+                    int(message.sequence),
+                    message.data,
+                )
+
+        self._messages = messages()
+
+    def _open_rosbags_input(self) -> None:
+        from replay.sources.rosbags_source import RosbagsSource
+
+        src = RosbagsSource(self.input_path, fmt=self.fmt, storage=self.storage)
+        self._close_input = src.close
+        self._anyreader = src.anyreader
+        self._input_topics = {c.topic for c in self._anyreader.connections}
+
+        def messages() -> Iterator[tuple[Any, int, int, int, bytes]]:
+            for conn, t_ns, data in self._anyreader.messages():
+                yield conn, int(t_ns), int(t_ns), 0, bytes(data)
+
+        self._messages = messages()
+
+    def _next_input(self) -> tuple[Any, int, int, int, bytes] | None:
+        with wrap_errors(self.input_path, "cannot read messages"):
+            return next(self._messages, None)
+
+    # ------------------------------------------------------------------ output
+    def _open_mcap_output(self, ros_version: int) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        self._fout: IO[bytes] = self._tmp.open("wb")
+        self._close_output = self._fout.close
+        self._writer = Writer(self._fout, compression=comp[self.compression])
+        fallback = "ros2" if ros_version == 2 else "ros1"
+        profile = self._profile if self.fmt == "mcap" else fallback
+        self._writer.start(profile=profile, library="virdo-est")
+        self._schema_ids: dict[Any, int] = {}
+        self._channel_ids: dict[Any, int] = {}
+        if self.fmt == "mcap":
+            if self._summary is not None:
+                for sid in sorted(self._summary.schemas):
+                    self._mcap_schema(self._summary.schemas[sid])
+                for cid in sorted(self._summary.channels):
+                    self._mcap_channel(self._summary.channels[cid])
+            for m in self._metadata:
+                self._writer.add_metadata(m.name, dict(m.metadata))
+            for a in self._attachments:
+                self._writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        else:
+            for conn in self._anyreader.connections:
+                self._conn_channel(conn, ros_version)
+        self._est_channels: dict[str, int] = {}
+        enc = "cdr" if ros_version == 2 else "ros1"
+        sch_enc = "ros2msg" if ros_version == 2 else "ros1msg"
+        for topic, typename in self._enc.topics.items():
+            text, md5 = self._enc.msgdef(typename)
+            sid = self._writer.register_schema(self._enc.schema_name(typename), sch_enc, text.encode())
+            meta = {} if ros_version == 2 else {"md5sum": md5}
+            self._est_channels[topic] = self._writer.register_channel(topic, enc, sid, meta)
+
+    def _mcap_schema(self, schema: Any) -> int:
+        if schema.id not in self._schema_ids:
+            self._schema_ids[schema.id] = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+        return self._schema_ids[schema.id]
+
+    def _mcap_channel(self, channel: Any, schema: Any = None) -> int:
+        if channel.id not in self._channel_ids:
+            sid = 0
+            if channel.schema_id:
+                if channel.schema_id in self._schema_ids:
+                    sid = self._schema_ids[channel.schema_id]
+                elif schema is not None:
+                    sid = self._mcap_schema(schema)
+            self._channel_ids[channel.id] = self._writer.register_channel(
+                channel.topic, channel.message_encoding, sid, dict(channel.metadata)
+            )
+        return self._channel_ids[channel.id]
+
+    def _conn_channel(self, conn: Any, ros_version: int) -> int:
+        key = (id(conn.owner), conn.id)
+        if key in self._channel_ids:
+            return self._channel_ids[key]
+        fmt = conn.msgdef.format
+        text = conn.msgdef.data
+        if ros_version == 2:
+            if fmt == MessageDefinitionFormat.IDL:
+                sch_enc = "ros2idl"
+            else:
+                sch_enc = "ros2msg"
+                if fmt == MessageDefinitionFormat.NONE or not text:
+                    text = self._anyreader.typestore.generate_msgdef(conn.msgtype, ros_version=2)[0]
+            name, enc, meta = conn.msgtype, "cdr", {}
+        else:
+            sch_enc, name, enc = "ros1msg", _ros1_name(conn.msgtype), "ros1"
+            meta = {"md5sum": conn.digest}
+            ext = conn.ext
+            if getattr(ext, "callerid", None):
+                meta["callerid"] = str(ext.callerid)
+            if getattr(ext, "latching", None) is not None:
+                meta["latching"] = str(int(ext.latching))
+        sid = self._writer.register_schema(name, sch_enc, text.encode())
+        self._channel_ids[key] = self._writer.register_channel(conn.topic, enc, sid, meta)
+        return self._channel_ids[key]
+
+    def _open_bag_output(self) -> None:
+        from rosbags.rosbag1 import Writer as Writer1
+
+        self._bag = Writer1(self._tmp)
+        if self.compression != "none":
+            self._bag.set_compression(Writer1.CompressionFormat.LZ4)
+        self._bag.open()
+        self._close_output = self._bag.close
+        self._bag_conns: dict[Any, Any] = {}
+        for conn in self._anyreader.connections:
+            ext = conn.ext
+            self._bag_conns[(id(conn.owner), conn.id)] = self._bag.add_connection(
+                conn.topic,
+                conn.msgtype,
+                msgdef=conn.msgdef.data,
+                md5sum=conn.digest,
+                callerid=getattr(ext, "callerid", None),
+                latching=getattr(ext, "latching", None),
+            )
+        self._est_bag_conns = {
+            topic: self._bag.add_connection(topic, typename, typestore=self._enc.ts)
+            for topic, typename in self._enc.topics.items()
+        }
+
+    def _write_copy(self, item: tuple[Any, int, int, int, bytes]) -> None:
+        key, log_time, publish_time, sequence, data = item
+        if self.output_format == "ros1-bag":
+            self._bag.write(self._bag_conns[(id(key.owner), key.id)], log_time, data)
+        elif self.fmt == "mcap":
+            schema, channel = key
+            cid = self._mcap_channel(channel, schema)
+            self._writer.add_message(cid, log_time, data, publish_time, sequence)
+        else:
+            cid = self._conn_channel(key, self._enc.ros_version)
+            self._writer.add_message(cid, log_time, data, publish_time, sequence)
+        self.copied += 1
+
+    def _copy_until(self, log_time_ns: int | None) -> None:
+        while True:
+            item = self._pending if self._pending is not None else self._next_input()
+            self._pending = None
+            if item is None:
+                return
+            if log_time_ns is not None and item[1] > log_time_ns:
+                self._pending = item
+                return
+            self._write_copy(item)
+
+    def _finish(self) -> None:
+        if self.output_format == "ros1-bag":
+            self._bag.close()
+            self._close_output = lambda: None
+        else:
+            self._writer.finish()
+            self._fout.flush()
+            os.fsync(self._fout.fileno())
+            self._fout.close()
+
+    # ------------------------------------------------------------------ estimates
+    def write(self, out: FrameOutput) -> None:
+        """Add one frame's estimates at ``out.log_time_ns`` (copying the input up to that time first)."""
+        if not self._open:
+            raise ReplayError("McapAnnotator.write called outside its with block")
+        if self._last_log_time is not None and out.log_time_ns < self._last_log_time:
+            raise ReplayError(
+                f"FrameOutput {out.index}: log time {out.log_time_ns} is before the previous frame's "
+                f"{self._last_log_time}; write estimates in log-time order"
+            )
+        self._last_log_time = out.log_time_ns
+        self._copy_until(out.log_time_ns)
+        try:
+            msgs = self._enc.encode(out)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ReplayError(f"FrameOutput {out.index}: cannot encode the estimate: {one_line(exc)}") from exc
+        for topic, data in msgs:
+            if self.output_format == "ros1-bag":
+                self._bag.write(self._est_bag_conns[topic], out.log_time_ns, data)
+            else:
+                self._writer.add_message(self._est_channels[topic], out.log_time_ns, data, out.log_time_ns, 0)
+        self.estimates += 1
+
+
+def default_output_suffix(input_path: str | os.PathLike[str]) -> str:
+    """``.bag`` for a ROS 1 input (so ROS 1 tooling reads the annotated log), ``.mcap`` otherwise."""
+    try:
+        fmt, _ = detect_format(Path(input_path))
+    except LogReadError:
+        return ".mcap"
+    return ".bag" if fmt == "ros1" else ".mcap"
