@@ -16,9 +16,7 @@ TIP = Box((L - 1e-9, -1.0, -1.0), (L + 1.0, 1.0, 1.0))
 
 def _strip(nu: float, size_m: float | None = None, E: float = 1.5e9) -> ElasticModel:
     mesh = MeshConfig() if size_m is None else MeshConfig(size_m=size_m)
-    tool = cantilever_strip(
-        length_m=L, width_m=W, thickness_m=T, material=Material("test", E, nu, 900.0), mesh=mesh
-    )
+    tool = cantilever_strip(length_m=L, width_m=W, thickness_m=T, material=Material("test", E, nu, 900.0), mesh=mesh)
     return ElasticModel(tool)
 
 
@@ -77,9 +75,7 @@ def test_reaction_moment_balances_the_load_moment(strip_nu0: ElasticModel) -> No
     np.testing.assert_allclose(sol.reaction_moment_origin_Nm, -load_moment, atol=1e-6)
     # about a point p: M_p = M_0 - p × R
     p = np.array([0.03, 0.0, 0.0])
-    np.testing.assert_allclose(
-        sol.reaction_moment_about(p), -np.cross(q - p, F / len(ids)).sum(axis=0), atol=1e-6
-    )
+    np.testing.assert_allclose(sol.reaction_moment_about(p), -np.cross(q - p, F / len(ids)).sum(axis=0), atol=1e-6)
 
 
 def test_fixture_that_clamps_no_node_is_refused(strip_nu0: ElasticModel) -> None:

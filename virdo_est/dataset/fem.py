@@ -227,8 +227,7 @@ class ElasticModel:
         if ids.size == 0:
             why = "only clamped ones" if inside.any() else "none"
             raise DatasetError(
-                f"load patch {load_box.to_list()} touches no free surface node of {self.tool.name!r} "
-                f"({why} inside)"
+                f"load patch {load_box.to_list()} touches no free surface node of {self.tool.name!r} ({why} inside)"
             )
         return ids
 
@@ -318,13 +317,9 @@ class ElasticModel:
         loaded = np.unique(np.concatenate([self._check_ids(ld.surface_ids) for ld in loads]))
         return self._solution(u, f, loaded, t0)
 
-    def solve_nodes(
-        self, surface_ids: NDArray[np.int64], force_N: NDArray[np.float64] | Sequence[float]
-    ) -> Solution:
+    def solve_nodes(self, surface_ids: NDArray[np.int64], force_N: NDArray[np.float64] | Sequence[float]) -> Solution:
         """Total force ``force_N`` (3,) N shared by the given surface nodes (indices into the surface)."""
-        return self.solve_loads(
-            [Load(np.asarray(surface_ids, dtype=np.int64), np.asarray(force_N, dtype=float))]
-        )
+        return self.solve_loads([Load(np.asarray(surface_ids, dtype=np.int64), np.asarray(force_N, dtype=float))])
 
     def solve(self, load_box: Box, force_N: NDArray[np.float64] | Sequence[float]) -> Solution:
         """Total force ``force_N`` (3,) N shared by the free surface nodes inside ``load_box``."""
@@ -336,10 +331,7 @@ class ElasticModel:
         F = np.stack([self.load_vector([ld]) for ld in loads], axis=1)
         U = np.zeros_like(F)
         U[self.free_dofs] = self._solve_free(F[self.free_dofs])
-        return [
-            self._solution(U[:, k], F[:, k], self._check_ids(ld.surface_ids), t0)
-            for k, ld in enumerate(loads)
-        ]
+        return [self._solution(U[:, k], F[:, k], self._check_ids(ld.surface_ids), t0) for k, ld in enumerate(loads)]
 
     def unit_responses(self, surface_ids: NDArray[np.int64]) -> NDArray[np.float64]:
         """Surface displacements (3, S, 3) m/N for a unit total force along x, y, z on the patch.
@@ -395,9 +387,7 @@ class ElasticModel:
                     f"iterations at load step {step}/{steps}; use more steps or a smaller load"
                 )
         r_int, _ = _hyperelastic(self.mesh, u, lam, mu, model, tangent=False)
-        return self._solution(
-            u, f, loaded, t0, info={"newton_iterations": float(total_iter)}, r_full=r_int - f
-        )
+        return self._solution(u, f, loaded, t0, info={"newton_iterations": float(total_iter)}, r_full=r_int - f)
 
 
 def _hyperelastic(

@@ -99,9 +99,7 @@ def _extract(gmsh: object) -> tuple[NDArray[np.float64], NDArray[np.int64], floa
     model = gmsh.model  # type: ignore[attr-defined]
     tags, xyz, _ = model.mesh.getNodes()
     etypes, etags, enodes = model.mesh.getElements(3)
-    conn_list = [
-        np.asarray(n, dtype=np.int64).reshape(-1, 4) for t, n in zip(etypes, enodes, strict=True) if t == 4
-    ]
+    conn_list = [np.asarray(n, dtype=np.int64).reshape(-1, 4) for t, n in zip(etypes, enodes, strict=True) if t == 4]
     tag_list = [np.asarray(g, dtype=np.int64) for t, g in zip(etypes, etags, strict=True) if t == 4]
     if not conn_list:
         raise DatasetError("gmsh produced no tetrahedra (is the geometry a closed volume?)")
@@ -121,9 +119,7 @@ def _extract(gmsh: object) -> tuple[NDArray[np.float64], NDArray[np.int64], floa
     return nodes, tets, float(quality.min())
 
 
-def orient_tets(
-    nodes: NDArray[np.float64], tets: NDArray[np.int64]
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+def orient_tets(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Swap two nodes of every negatively oriented tet; return the tets and their volumes (M,) m³."""
     tets = tets.copy()
     p = nodes[tets]

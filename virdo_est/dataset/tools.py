@@ -41,9 +41,7 @@ class Material:
 
     def __post_init__(self) -> None:
         if not (self.E_Pa > 0 and np.isfinite(self.E_Pa)):
-            raise DatasetError(
-                f"material {self.name!r}: E must be a positive number of pascals, got {self.E_Pa}"
-            )
+            raise DatasetError(f"material {self.name!r}: E must be a positive number of pascals, got {self.E_Pa}")
         if not (0.0 <= self.nu < 0.5):
             raise DatasetError(f"material {self.name!r}: nu must be in [0, 0.5), got {self.nu}")
         if not (self.density_kg_m3 > 0 and np.isfinite(self.density_kg_m3)):
@@ -89,9 +87,7 @@ class Box:
                 f"{what} must be 6 numbers [xmin, ymin, zmin, xmax, ymax, zmax], got {values!r}"
             ) from None
         if len(v) != 6:
-            raise DatasetError(
-                f"{what} must be 6 numbers [xmin, ymin, zmin, xmax, ymax, zmax], got {values!r}"
-            )
+            raise DatasetError(f"{what} must be 6 numbers [xmin, ymin, zmin, xmax, ymax, zmax], got {values!r}")
         return cls((v[0], v[1], v[2]), (v[3], v[4], v[5]))
 
     @classmethod
@@ -205,9 +201,7 @@ def tool_from_tet_mesh(
         lo = tet_mesh.nodes.min(axis=0)
         hi = tet_mesh.nodes.max(axis=0)
         load_region = Box(tuple(lo), tuple(hi))
-    return Tool(
-        name, material, fixture, tet_mesh, ids.astype(np.int64), surface_faces, load_region, contact_axis
-    )
+    return Tool(name, material, fixture, tet_mesh, ids.astype(np.int64), surface_faces, load_region, contact_axis)
 
 
 # --- procedural geometry (gmsh OCC) ---------------------------------------------------------------
