@@ -161,10 +161,16 @@ class CameraConfig:
     """Frame rate, Hz."""
     encoding: Literal["16UC1", "32FC1"] = "16UC1"
     """``16UC1``: uint16 millimetres, 0 = invalid; ``32FC1``: float32 metres, NaN = invalid."""
-    eye_m: tuple[float, float, float] = (0.60, -0.27, 0.50)
-    """Optical centre in the world frame, metres."""
-    target_m: tuple[float, float, float] = (0.49, 0.0, 0.20)
-    """Point the optical axis goes through, world frame, metres."""
+    eye_m: tuple[float, float, float] | None = None
+    """Optical centre in the world frame, metres; None: framed automatically (see ``view_direction``)."""
+    target_m: tuple[float, float, float] | None = None
+    """Point the optical axis goes through, world frame, metres; None: the tool at 65 % of its length."""
+    view_direction: tuple[float, float, float] = (0.26, -0.64, 0.71)
+    """Automatic framing: direction from the target to the camera (world frame, normalised)."""
+    distance_per_length: float = 1.35
+    """Automatic framing: camera distance = this × tool length (at least ``min_distance_m``)."""
+    min_distance_m: float = 0.35
+    """Automatic framing: nearest camera distance, metres."""
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
     """Depth noise and dropout model."""
     latency_ms: float = 8.0
@@ -341,6 +347,12 @@ class SessionConfig:
                         ("rig.tf_rate_hz", self.rig.tf_rate_hz)):
             if not (np.isfinite(v) and 0.1 <= v <= 10_000):
                 raise ConfigError(f"{name} must be between 0.1 and 10000 Hz, got {v}")
+        cam = self.camera
+        if np.linalg.norm(cam.view_direction) == 0 or not cam.distance_per_length > 0 or not cam.min_distance_m > 0:
+            raise ConfigError("camera.view_direction must be non-zero and the framing distances positive")
+        if cam.width <= 0 or cam.height <= 0 or not cam.focal_px > 0:
+            raise ConfigError(f"camera size and focal length must be positive, got {cam.width}x{cam.height}, "
+                              f"f={cam.focal_px}")
         if not 0.0 <= self.robustness.drop_depth_fraction < 1.0:
             raise ConfigError(f"robustness.drop_depth_fraction must be in [0, 1), got "
                               f"{self.robustness.drop_depth_fraction}")
@@ -488,7 +500,7 @@ class _Rig:
     T_world_optical: F64
 
 
-def _make_rig(cfg: SessionConfig) -> _Rig:
+def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
     rig = cfg.rig
     R_wt = _rot("z", rig.tool_yaw_deg) @ _rot("y", rig.tool_pitch_deg)
     T_world_tool = _pose(R_wt, rig.tool_position_m)
@@ -500,7 +512,16 @@ def _make_rig(cfg: SessionConfig) -> _Rig:
     T_world_flange = T_world_sensor @ _inv(T_flange_sensor)
     T_world_base = _pose(_rot("z", rig.base_yaw_deg), rig.base_position_m)
     T_base_flange = _inv(T_world_base) @ T_world_flange
-    T_world_optical = look_at(eye=cfg.camera.eye_m, target=cfg.camera.target_m, up=(0.0, 0.0, 1.0))
+    cam = cfg.camera
+    target = (np.asarray(cam.target_m, dtype=np.float64) if cam.target_m is not None
+              else _apply(T_world_tool, np.array([[0.65 * tool_length_m, 0.0, 0.0]]))[0])
+    if cam.eye_m is not None:
+        eye = np.asarray(cam.eye_m, dtype=np.float64)
+    else:
+        d = np.asarray(cam.view_direction, dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        eye = target + d * max(cam.min_distance_m, cam.distance_per_length * tool_length_m)
+    T_world_optical = look_at(eye=eye, target=target, up=(0.0, 0.0, 1.0))
     # REP-103: optical z = link x, optical x = -link y, optical y = -link z; a small lens offset
     R_lo = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     T_link_optical = _pose(R_lo, (0.0, 0.015, 0.0))
@@ -879,7 +900,7 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
     load = _make_load(cfg, tool, solver)
     timings["fem"] = time.perf_counter() - t0
 
-    rig = _make_rig(cfg)
+    rig = _make_rig(cfg, tool.length_m)
     names = cfg.frame_names
     topics = cfg.topics
     V0 = tool.surface_vertices_m
