@@ -7,6 +7,8 @@ Discovery rules (each choice comes with a one-line reason that ``inspect`` print
 - wrench: the ``geometry_msgs/WrenchStamped`` topic (else a header-less ``geometry_msgs/Wrench`` one).
 - tf: every ``tf2_msgs/TFMessage`` / legacy ``tf/tfMessage`` topic, ``/tf_static`` first.
 
+Topics under ``/virdo_est/`` (estimates an earlier replay added) are never discovered, only overridden.
+
 Several candidates that the rules cannot separate are a :class:`TopicError` listing them and naming the
 override. Overrides come from options or from the ``[topics]`` table of a TOML config file::
 
@@ -32,6 +34,7 @@ from replay.sources.base import LogSource, TopicInfo
 from replay.sources.decode import CAMERA_INFO_TYPES, DEPTH_TYPES, TF_TYPES, WRENCH_STAMPED, WRENCH_TYPES
 
 ROLES = ("depth", "camera_info", "wrench", "tf")
+ESTIMATE_PREFIX = "/virdo_est/"
 _ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "depth": DEPTH_TYPES,
     "camera_info": CAMERA_INFO_TYPES,
@@ -44,6 +47,10 @@ _OPTION = {
     "wrench": "--wrench-topic",
     "tf": "--tf-topic",
 }
+
+
+class TopicOverrideError(TopicError):
+    """An override names a topic the log lacks, or one of the wrong type (a user error, never reported away)."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +72,7 @@ class TopicOverrides:
         values: dict[str, Any] = {}
         for key, value in data.items():
             if key not in ROLES:
-                raise TopicError(
-                    f"{origin}: [topics] has unknown key {key!r} (expected one of {', '.join(ROLES)})"
-                )
+                raise TopicError(f"{origin}: [topics] has unknown key {key!r} (expected one of {', '.join(ROLES)})")
             if key == "tf":
                 items = [value] if isinstance(value, str) else value
                 if not isinstance(items, list) or not all(isinstance(v, str) and v for v in items):
@@ -132,20 +137,19 @@ class TopicSelection:
 def _check_override(role: str, name: str, by_name: dict[str, TopicInfo], where: str) -> str:
     if name not in by_name:
         known = ", ".join(sorted(by_name)) or "none"
-        raise TopicError(
+        raise TopicOverrideError(
             f"{where}: {role} topic {name!r} (given by override) is not in the log (topics: {known})"
         )
     if by_name[name].type not in _ROLE_TYPES[role]:
-        raise TopicError(
-            f"{where}: {role} topic {name} has type {by_name[name].type}, "
-            f"expected {' or '.join(_ROLE_TYPES[role])}"
+        raise TopicOverrideError(
+            f"{where}: {role} topic {name} has type {by_name[name].type}, expected {' or '.join(_ROLE_TYPES[role])}"
         )
     return name
 
 
 def _ambiguous(role: str, names: Sequence[str], where: str) -> TopicError:
     return TopicError(
-        f"{where}: several {role} topics ({', '.join(names)}): choose one with {_OPTION[role]} "
+        f"{where}: several {role} topics ({', '.join(sorted(names))}): choose one with {_OPTION[role]} "
         f"or '{role} = \"...\"' in the [topics] table of the config file"
     )
 
@@ -170,7 +174,7 @@ def discover(
     notes: list[str] = []
 
     def of(role: str) -> list[TopicInfo]:
-        return [t for t in topics if t.type in _ROLE_TYPES[role]]
+        return [t for t in topics if t.type in _ROLE_TYPES[role] and not t.name.startswith(ESTIMATE_PREFIX)]
 
     # depth
     if ov.depth is not None:
@@ -179,9 +183,7 @@ def discover(
     else:
         cands = of("depth")
         if not cands:
-            raise TopicError(
-                f"{where}: no depth topic (no sensor_msgs/Image topic; the log has {len(topics)} topics)"
-            )
+            raise TopicError(f"{where}: no depth topic (no sensor_msgs/Image topic; the log has {len(topics)} topics)")
         if len(cands) == 1:
             depth, reasons["depth"] = cands[0].name, "the only sensor_msgs/Image topic"
         else:
@@ -260,6 +262,4 @@ def select_topics(
     warn: bool = True,
 ) -> TopicSelection:
     """:func:`discover` over an open log's topics."""
-    return discover(
-        source.topics, overrides, where=str(source.path), require_wrench=require_wrench, warn=warn
-    )
+    return discover(source.topics, overrides, where=str(source.path), require_wrench=require_wrench, warn=warn)
