@@ -343,27 +343,34 @@ class SessionConfig:
             raise ConfigError(f"mesh_size_m must be between 0.5 mm and 50 mm, got {self.mesh_size_m}")
         if self.camera.encoding not in ("16UC1", "32FC1"):
             raise ConfigError(f"camera.encoding must be '16UC1' or '32FC1', got {self.camera.encoding!r}")
-        for name, v in (("camera.rate_hz", self.camera.rate_hz), ("ft.rate_hz", self.ft.rate_hz),
-                        ("rig.tf_rate_hz", self.rig.tf_rate_hz)):
+        for name, v in (
+            ("camera.rate_hz", self.camera.rate_hz),
+            ("ft.rate_hz", self.ft.rate_hz),
+            ("rig.tf_rate_hz", self.rig.tf_rate_hz),
+        ):
             if not (np.isfinite(v) and 0.1 <= v <= 10_000):
                 raise ConfigError(f"{name} must be between 0.1 and 10000 Hz, got {v}")
         cam = self.camera
         if np.linalg.norm(cam.view_direction) == 0 or not cam.distance_per_length > 0 or not cam.min_distance_m > 0:
             raise ConfigError("camera.view_direction must be non-zero and the framing distances positive")
         if cam.width <= 0 or cam.height <= 0 or not cam.focal_px > 0:
-            raise ConfigError(f"camera size and focal length must be positive, got {cam.width}x{cam.height}, "
-                              f"f={cam.focal_px}")
+            raise ConfigError(
+                f"camera size and focal length must be positive, got {cam.width}x{cam.height}, f={cam.focal_px}"
+            )
         if not 0.0 <= self.robustness.drop_depth_fraction < 1.0:
-            raise ConfigError(f"robustness.drop_depth_fraction must be in [0, 1), got "
-                              f"{self.robustness.drop_depth_fraction}")
+            raise ConfigError(
+                f"robustness.drop_depth_fraction must be in [0, 1), got {self.robustness.drop_depth_fraction}"
+            )
         if not 0.0 <= self.robustness.jitter_ms <= 100.0:
             raise ConfigError(f"robustness.jitter_ms must be in [0, 100], got {self.robustness.jitter_ms}")
         ld = self.load
         fr = (ld.static_frac, ld.ramp_frac, ld.move_frac, ld.release_frac)
         if any(f < 0 for f in fr) or sum(fr) > 1.0 + 1e-9 or ld.ramp_frac <= 0 or ld.release_frac <= 0:
-            raise ConfigError("load phase fractions must be >= 0 with ramp and release > 0 and sum <= 1, "
-                              f"got static={ld.static_frac} ramp={ld.ramp_frac} move={ld.move_frac} "
-                              f"release={ld.release_frac}")
+            raise ConfigError(
+                "load phase fractions must be >= 0 with ramp and release > 0 and sum <= 1, "
+                f"got static={ld.static_frac} ramp={ld.ramp_frac} move={ld.move_frac} "
+                f"release={ld.release_frac}"
+            )
         if ld.stations < 1:
             raise ConfigError(f"load.stations must be >= 1, got {ld.stations}")
         if ld.peak_force_N is not None and not (np.isfinite(ld.peak_force_N) and ld.peak_force_N >= 0):
@@ -372,8 +379,11 @@ class SessionConfig:
             raise ConfigError(f"load.max_deflection_frac must be in [0, 0.3], got {ld.max_deflection_frac}")
         if np.linalg.norm(ld.direction) == 0:
             raise ConfigError("load.direction must be a non-zero vector")
-        topics = [v for k, v in asdict(self.topics).items()
-                  if self.robustness.extra_topics or k not in ("joint_states", "color", "status")]
+        topics = [
+            v
+            for k, v in asdict(self.topics).items()
+            if self.robustness.extra_topics or k not in ("joint_states", "color", "status")
+        ]
         for t in topics:
             if not isinstance(t, str) or not t.startswith("/") or " " in t:
                 raise ConfigError(f"topic names must start with '/' and hold no spaces, got {t!r}")
@@ -469,10 +479,26 @@ def _quat_xyzw(R: F64) -> F64:
 def _box_mesh(lo: npt.ArrayLike, hi: npt.ArrayLike) -> tuple[F64, npt.NDArray[np.int32]]:
     """An axis-aligned box as 8 vertices and 12 outward triangles."""
     lo_, hi_ = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    V = np.array([[hi_[0] if i & 1 else lo_[0], hi_[1] if i & 2 else lo_[1], hi_[2] if i & 4 else lo_[2]]
-                  for i in range(8)])
-    F = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4],
-                  [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]], dtype=np.int32)
+    V = np.array(
+        [[hi_[0] if i & 1 else lo_[0], hi_[1] if i & 2 else lo_[1], hi_[2] if i & 4 else lo_[2]] for i in range(8)]
+    )
+    F = np.array(
+        [
+            [0, 2, 1],
+            [1, 2, 3],
+            [4, 5, 6],
+            [5, 7, 6],
+            [0, 1, 4],
+            [1, 5, 4],
+            [2, 6, 3],
+            [3, 6, 7],
+            [0, 4, 2],
+            [2, 4, 6],
+            [1, 3, 5],
+            [3, 7, 5],
+        ],
+        dtype=np.int32,
+    )
     return V, F
 
 
@@ -513,8 +539,11 @@ def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
     T_world_base = _pose(_rot("z", rig.base_yaw_deg), rig.base_position_m)
     T_base_flange = _inv(T_world_base) @ T_world_flange
     cam = cfg.camera
-    target = (np.asarray(cam.target_m, dtype=np.float64) if cam.target_m is not None
-              else _apply(T_world_tool, np.array([[0.65 * tool_length_m, 0.0, 0.0]]))[0])
+    target = (
+        np.asarray(cam.target_m, dtype=np.float64)
+        if cam.target_m is not None
+        else _apply(T_world_tool, np.array([[0.65 * tool_length_m, 0.0, 0.0]]))[0]
+    )
     if cam.eye_m is not None:
         eye = np.asarray(cam.eye_m, dtype=np.float64)
     else:
@@ -526,8 +555,16 @@ def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
     R_lo = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
     T_link_optical = _pose(R_lo, (0.0, 0.015, 0.0))
     T_world_link = T_world_optical @ _inv(T_link_optical)
-    return _Rig(T_world_base, T_base_flange, T_flange_sensor, T_sensor_tool, T_world_tool, T_world_link,
-                T_link_optical, T_world_optical)
+    return _Rig(
+        T_world_base,
+        T_base_flange,
+        T_flange_sensor,
+        T_sensor_tool,
+        T_world_tool,
+        T_world_link,
+        T_link_optical,
+        T_world_optical,
+    )
 
 
 def _gripper_mesh(nominal: F64, grip_x: float) -> tuple[F64, npt.NDArray[np.int32]]:
@@ -626,8 +663,10 @@ def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
                 break
             r *= 1.6
         if ids.size == 0:
-            raise SimulationError(f"no surface node of {tool.name!r} faces the load near x={xs[k]:.3f} "
-                                  f"y={ys[k]:.3f} m (load station {k}); change load.direction or the path")
+            raise SimulationError(
+                f"no surface node of {tool.name!r} faces the load near x={xs[k]:.3f} "
+                f"y={ys[k]:.3f} m (load station {k}); change load.direction or the path"
+            )
         # keep the lowest layer along the push direction (a shell has two faces within the radius)
         h = V0[ids] @ direction
         ids = ids[h <= h.min() + 0.004]
@@ -642,8 +681,9 @@ def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
     if ld.peak_force_N is not None:
         peak = float(ld.peak_force_N)
     else:
-        per_newton = max(float(np.linalg.norm(np.einsum("c,csk->sk", direction, responses[k]), axis=1).max())
-                         for k in range(K))
+        per_newton = max(
+            float(np.linalg.norm(np.einsum("c,csk->sk", direction, responses[k]), axis=1).max()) for k in range(K)
+        )
         peak = ld.max_deflection_frac * tool.length_m / max(per_newton, 1e-12)
     n = cfg.frames
     t_static = max(ld.static_frac, (ld.min_static_frames - 0.5) / n)
@@ -651,10 +691,13 @@ def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
     t_move = t_ramp + ld.move_frac
     t_release = t_move + ld.release_frac
     if t_release > 1.0:
-        raise ConfigError(f"with {n} frames the {ld.min_static_frames} static frames and the load phases "
-                          f"do not fit; use more frames or shorter phases")
-    return _Load(station_ids, points, responses, reactions, moments, direction, peak,
-                 t_static, t_ramp, t_move, t_release)
+        raise ConfigError(
+            f"with {n} frames the {ld.min_static_frames} static frames and the load phases "
+            f"do not fit; use more frames or shorter phases"
+        )
+    return _Load(
+        station_ids, points, responses, reactions, moments, direction, peak, t_static, t_ramp, t_move, t_release
+    )
 
 
 # --- message building --------------------------------------------------------------------------------
@@ -675,18 +718,28 @@ class _Messages:
         if ros1:
             self.ts = get_typestore(Stores.ROS1_NOETIC)
             if "tf2_msgs/msg/TFMessage" not in self.ts.types:
-                self.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                                    "tf2_msgs/msg/TFMessage"))
+                self.ts.register(
+                    get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+                )
         else:
             self.ts = get_typestore(Stores.ROS2_HUMBLE)
         self._seq: dict[str, int] = {}
         T = self.ts.types
-        self.Header, self.Image, self.CameraInfo = T["std_msgs/msg/Header"], T["sensor_msgs/msg/Image"], \
-            T["sensor_msgs/msg/CameraInfo"]
-        self.Wrench, self.WrenchStamped, self.Vector3 = T["geometry_msgs/msg/Wrench"], \
-            T["geometry_msgs/msg/WrenchStamped"], T["geometry_msgs/msg/Vector3"]
-        self.TF, self.TransformStamped, self.Transform = T["tf2_msgs/msg/TFMessage"], \
-            T["geometry_msgs/msg/TransformStamped"], T["geometry_msgs/msg/Transform"]
+        self.Header, self.Image, self.CameraInfo = (
+            T["std_msgs/msg/Header"],
+            T["sensor_msgs/msg/Image"],
+            T["sensor_msgs/msg/CameraInfo"],
+        )
+        self.Wrench, self.WrenchStamped, self.Vector3 = (
+            T["geometry_msgs/msg/Wrench"],
+            T["geometry_msgs/msg/WrenchStamped"],
+            T["geometry_msgs/msg/Vector3"],
+        )
+        self.TF, self.TransformStamped, self.Transform = (
+            T["tf2_msgs/msg/TFMessage"],
+            T["geometry_msgs/msg/TransformStamped"],
+            T["geometry_msgs/msg/Transform"],
+        )
         self.Quaternion, self.ROI = T["geometry_msgs/msg/Quaternion"], T["sensor_msgs/msg/RegionOfInterest"]
 
     def header(self, key: str, stamp_ns: int, frame_id: str) -> Any:
@@ -700,16 +753,27 @@ class _Messages:
         h, w = data.shape[:2]
         raw = np.ascontiguousarray(data)
         step = raw.strides[0]
-        return self.Image(header=self.header(key, stamp_ns, frame_id), height=h, width=w, encoding=encoding,
-                          is_bigendian=0, step=step, data=raw.view(np.uint8).reshape(-1))
+        return self.Image(
+            header=self.header(key, stamp_ns, frame_id),
+            height=h,
+            width=w,
+            encoding=encoding,
+            is_bigendian=0,
+            step=step,
+            data=raw.view(np.uint8).reshape(-1),
+        )
 
     def camera_info(self, key: str, stamp_ns: int, frame_id: str, K: CameraIntrinsics) -> Any:
         k = K.K.reshape(-1)
         P = np.zeros((3, 4))
         P[:, :3] = K.K
         kw: dict[str, Any] = {
-            "header": self.header(key, stamp_ns, frame_id), "height": K.height, "width": K.width,
-            "distortion_model": "plumb_bob", "binning_x": 0, "binning_y": 0,
+            "header": self.header(key, stamp_ns, frame_id),
+            "height": K.height,
+            "width": K.width,
+            "distortion_model": "plumb_bob",
+            "binning_x": 0,
+            "binning_y": 0,
             "roi": self.ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
         }
         arrays = {"d": np.zeros(5), "k": k, "r": np.eye(3).reshape(-1), "p": P.reshape(-1)}
@@ -719,18 +783,25 @@ class _Messages:
 
     def wrench(self, key: str, stamp_ns: int, frame_id: str, w: F64) -> Any:
         V = self.Vector3
-        return self.WrenchStamped(header=self.header(key, stamp_ns, frame_id),
-                                  wrench=self.Wrench(force=V(x=float(w[0]), y=float(w[1]), z=float(w[2])),
-                                                     torque=V(x=float(w[3]), y=float(w[4]), z=float(w[5]))))
+        return self.WrenchStamped(
+            header=self.header(key, stamp_ns, frame_id),
+            wrench=self.Wrench(
+                force=V(x=float(w[0]), y=float(w[1]), z=float(w[2])),
+                torque=V(x=float(w[3]), y=float(w[4]), z=float(w[5])),
+            ),
+        )
 
     def transform(self, key: str, stamp_ns: int, parent: str, child: str, T: F64) -> Any:
         q = _quat_xyzw(T[:3, :3])
         t = T[:3, 3]
         return self.TransformStamped(
-            header=self.header(key, stamp_ns, parent), child_frame_id=child,
-            transform=self.Transform(translation=self.Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
-                                     rotation=self.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                              w=float(q[3]))))
+            header=self.header(key, stamp_ns, parent),
+            child_frame_id=child,
+            transform=self.Transform(
+                translation=self.Vector3(x=float(t[0]), y=float(t[1]), z=float(t[2])),
+                rotation=self.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+            ),
+        )
 
     def tf(self, transforms: list[Any]) -> Any:
         return self.TF(transforms=transforms)
@@ -738,8 +809,12 @@ class _Messages:
     def joint_state(self, key: str, stamp_ns: int, q: F64) -> Any:
         names = [f"joint_{i + 1}" for i in range(len(q))]
         return self.ts.types["sensor_msgs/msg/JointState"](
-            header=self.header(key, stamp_ns, ""), name=names, position=np.asarray(q, dtype=np.float64),
-            velocity=np.zeros(len(q)), effort=np.zeros(len(q)))
+            header=self.header(key, stamp_ns, ""),
+            name=names,
+            position=np.asarray(q, dtype=np.float64),
+            velocity=np.zeros(len(q)),
+            effort=np.zeros(len(q)),
+        )
 
     def string(self, text: str) -> Any:
         return self.ts.types["std_msgs/msg/String"](data=text)
@@ -786,11 +861,9 @@ class _LogWriter:
         if self.fmt == "mcap":
             text = ts.generate_msgdef(msgtype, ros_version=2)[0]
             sid = self._w.register_schema(name=msgtype, encoding="ros2msg", data=text.encode())
-            self._handles[topic] = self._w.register_channel(topic=topic, message_encoding="cdr",
-                                                            schema_id=sid)
+            self._handles[topic] = self._w.register_channel(topic=topic, message_encoding="cdr", schema_id=sid)
         elif self.fmt == "ros1":
-            self._handles[topic] = self._w.add_connection(topic, msgtype, typestore=ts,
-                                                          latching=1 if latched else None)
+            self._handles[topic] = self._w.add_connection(topic, msgtype, typestore=ts, latching=1 if latched else None)
         else:
             self._handles[topic] = self._w.add_connection(topic, msgtype, typestore=ts)
         self._types[topic] = msgtype
@@ -799,8 +872,13 @@ class _LogWriter:
     def write(self, topic: str, log_time_ns: int, msg: Any) -> None:
         data = self.msgs.serialize(msg, self._types[topic])
         if self.fmt == "mcap":
-            self._w.add_message(channel_id=self._handles[topic], log_time=int(log_time_ns), data=data,
-                                publish_time=int(log_time_ns), sequence=self.counts[topic])
+            self._w.add_message(
+                channel_id=self._handles[topic],
+                log_time=int(log_time_ns),
+                data=data,
+                publish_time=int(log_time_ns),
+                sequence=self.counts[topic],
+            )
         else:
             self._w.write(self._handles[topic], int(log_time_ns), data)
         self.counts[topic] += 1
@@ -864,8 +942,12 @@ def _log_path(out: Path, fmt: str) -> Path:
     return out
 
 
-def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | None = None,
-                     progress: Callable[[int, int], None] | None = None) -> SessionInfo:
+def simulate_session(
+    out: str | os.PathLike[str],
+    *,
+    config: SessionConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SessionInfo:
     """Simulate a recorded session and write it to ``out`` plus the truth sidecar (see the module docstring).
 
     ``out``: the log path (``.mcap`` / ``.bag`` appended when missing for those formats; a folder for
@@ -955,8 +1037,7 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
         for i, ws in enumerate(wts):
             for k, wk in ws:
                 ids = load.station_ids[k]
-                disp = sum(np.einsum("c,cqk->qk", forces[i] * w2, load.responses[k2][:, ids])
-                           for k2, w2 in ws)
+                disp = sum(np.einsum("c,cqk->qk", forces[i] * w2, load.responses[k2][:, ids]) for k2, w2 in ws)
                 out_p[i] += wk * (V0[ids] + disp).mean(axis=0)
         return out_p
 
@@ -1033,18 +1114,24 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
                 tr = msgs.transform("tf", int(t), names.base, names.flange, rig.T_base_flange)
                 small.append((int(t) + tf_lat, 1, topics.tf, msgs.tf([tr])))
             for j in range(len(ft_t)):
-                small.append((int(ft_log[j]), 2, topics.wrench,
-                              msgs.wrench("ft", int(ft_stamp[j]), names.ft_sensor, ft_meas[j])))
+                small.append(
+                    (int(ft_log[j]), 2, topics.wrench, msgs.wrench("ft", int(ft_stamp[j]), names.ft_sensor, ft_meas[j]))
+                )
             if rob.extra_topics:
                 q0 = np.array([0.0, -0.6, 0.0, -2.1, 0.0, 1.5, 0.8])
                 for t in _times_ns(start, 100.0, t_end - 1):
                     q = q0 + rng_extra.normal(scale=1e-4, size=7)
-                    small.append((int(t) + 300_000, 3, topics.joint_states,
-                                  msgs.joint_state("js", int(t), q)))
+                    small.append((int(t) + 300_000, 3, topics.joint_states, msgs.joint_state("js", int(t), q)))
                 color = np.full((120, 160, 3), 128, dtype=np.uint8)
                 for t in _times_ns(start, 5.0, t_end - 1):
-                    small.append((int(t) + 20_000_000, 4, topics.color,
-                                  msgs.image("col", int(t), "camera_color_optical_frame", color, "rgb8")))
+                    small.append(
+                        (
+                            int(t) + 20_000_000,
+                            4,
+                            topics.color,
+                            msgs.image("col", int(t), "camera_color_optical_frame", color, "rgb8"),
+                        )
+                    )
                 for t in _times_ns(start, 1.0, t_end - 1):
                     small.append((int(t) + 100_000, 5, topics.status, msgs.string("state: holding tool")))
             small.sort(key=lambda e: (e[0], e[1]))
@@ -1059,22 +1146,26 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
                         progress(i + 1, n)
                     continue
                 t0 = time.perf_counter()
-                res = render_depth([(_apply(rig.T_world_tool, V), faces), *static_meshes], intrinsics=intr,
-                                   T_world_cam=rig.T_world_optical)
+                res = render_depth(
+                    [(_apply(rig.T_world_tool, V), faces), *static_meshes],
+                    intrinsics=intr,
+                    T_world_cam=rig.T_world_optical,
+                )
                 t1 = time.perf_counter()
                 depth = apply_depth_noise(res, intrinsics=intr, config=cfg.camera.noise, rng=rng_depth)
-                data: npt.NDArray[Any] = (encode_16uc1_mm(depth) if cfg.camera.encoding == "16UC1"
-                                          else depth.astype(np.float32))
+                data: npt.NDArray[Any] = (
+                    encode_16uc1_mm(depth) if cfg.camera.encoding == "16UC1" else depth.astype(np.float32)
+                )
                 t2 = time.perf_counter()
                 log_t = int(frame_log[i])
                 while pending is not None and pending[0] <= log_t:
                     writer.write(pending[2], pending[0], pending[3])
                     pending = next(it, None)
                 stamp = int(frame_stamp[i])
-                writer.write(topics.depth, log_t,
-                        msgs.image("depth", stamp, names.camera_optical, data, cfg.camera.encoding))
-                writer.write(topics.camera_info, log_t,
-                        msgs.camera_info("info", stamp, names.camera_optical, intr))
+                writer.write(
+                    topics.depth, log_t, msgs.image("depth", stamp, names.camera_optical, data, cfg.camera.encoding)
+                )
+                writer.write(topics.camera_info, log_t, msgs.camera_info("info", stamp, names.camera_optical, intr))
                 timings["render"] += t1 - t0
                 timings["noise"] += t2 - t1
                 timings["write"] += time.perf_counter() - t2
@@ -1143,8 +1234,17 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
         "T_camera_link_optical": rig.T_link_optical,
         "T_world_optical": rig.T_world_optical,
         "T_optical_tool": _inv(rig.T_world_optical) @ rig.T_world_tool,
-        "frame_names": np.array([names.world, names.base, names.flange, names.ft_sensor, names.tool,
-                                 names.camera_link, names.camera_optical]),
+        "frame_names": np.array(
+            [
+                names.world,
+                names.base,
+                names.flange,
+                names.ft_sensor,
+                names.tool,
+                names.camera_link,
+                names.camera_optical,
+            ]
+        ),
         "topics": np.array([topics.depth, topics.camera_info, topics.wrench, topics.tf, topics.tf_static]),
         "depth_encoding": np.array(cfg.camera.encoding),
         "seed": np.array(cfg.seed, dtype=np.int64),
@@ -1154,12 +1254,19 @@ def simulate_session(out: str | os.PathLike[str], *, config: SessionConfig | Non
     }
     _save_npz_atomic(truth_path, truth)
 
-    all_log = [int(start - 1_000_000), int(frame_log[written].max()), int(ft_log.max()),
-               int(tf_t.max() + 500_000)]
+    all_log = [int(start - 1_000_000), int(frame_log[written].max()), int(ft_log.max()), int(tf_t.max() + 500_000)]
     return SessionInfo(
-        log_path=log_path, truth_path=truth_path, format=cfg.format, object=cfg.object, frames=n,
-        depth_frames_written=int(written.sum()), message_counts=dict(writer.counts), start_ns=min(all_log),
-        end_ns=max(all_log), peak_force_N=float(load.peak_N),
-        max_deflection_m=float(truth["max_deflection_m"].max()), wall_s=time.perf_counter() - t_wall,
+        log_path=log_path,
+        truth_path=truth_path,
+        format=cfg.format,
+        object=cfg.object,
+        frames=n,
+        depth_frames_written=int(written.sum()),
+        message_counts=dict(writer.counts),
+        start_ns=min(all_log),
+        end_ns=max(all_log),
+        peak_force_N=float(load.peak_N),
+        max_deflection_m=float(truth["max_deflection_m"].max()),
+        wall_s=time.perf_counter() - t_wall,
         timings_s=timings,
     )

@@ -77,14 +77,12 @@ class CameraIntrinsics:
 
     def __post_init__(self) -> None:
         if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ConfigError(
-                f"camera intrinsics: width and height must be positive, got {self.width}x{self.height}")
+            raise ConfigError(f"camera intrinsics: width and height must be positive, got {self.width}x{self.height}")
         for name in ("fx", "fy", "cx", "cy"):
             if not np.isfinite(getattr(self, name)):
                 raise ConfigError(f"camera intrinsics: {name} is not finite ({getattr(self, name)})")
         if self.fx <= 0 or self.fy <= 0:
-            raise ConfigError(
-                f"camera intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+            raise ConfigError(f"camera intrinsics: focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
 
     @property
     def K(self) -> npt.NDArray[np.float64]:  # noqa: N802 (the conventional name)
@@ -99,14 +97,19 @@ class CameraIntrinsics:
             raise RenderError(f"intrinsic matrix K must have shape (3, 3), got {m.shape}")
         if abs(m[0, 1]) > 1e-9:
             raise RenderError(f"intrinsic matrix K has skew {m[0, 1]}; only zero skew is supported")
-        return cls(width=int(width), height=int(height), fx=float(m[0, 0]), fy=float(m[1, 1]),
-                   cx=float(m[0, 2]), cy=float(m[1, 2]))
+        return cls(
+            width=int(width),
+            height=int(height),
+            fx=float(m[0, 0]),
+            fy=float(m[1, 1]),
+            cx=float(m[0, 2]),
+            cy=float(m[1, 2]),
+        )
 
     @classmethod
     def d435_like(cls, *, width: int = 640, height: int = 480, focal_px: float = 615.0) -> CameraIntrinsics:
         """A RealSense-D435-like depth camera: 640 x 480, f = 615 px, centred principal point."""
-        return cls(width=width, height=height, fx=focal_px, fy=focal_px,
-                   cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
+        return cls(width=width, height=height, fx=focal_px, fy=focal_px, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0)
 
 
 @dataclass(frozen=True)
@@ -134,24 +137,27 @@ class DepthNoiseConfig:
 
     def __post_init__(self) -> None:
         if self.baseline_m <= 0 or self.subpixel_px < 0:
-            raise ConfigError(f"depth noise: baseline_m must be > 0 and subpixel_px >= 0 "
-                              f"(got {self.baseline_m}, {self.subpixel_px})")
+            raise ConfigError(
+                f"depth noise: baseline_m must be > 0 and subpixel_px >= 0 (got {self.baseline_m}, {self.subpixel_px})"
+            )
         if not 0.0 <= self.grazing_start_deg < self.grazing_end_deg <= 90.0:
-            raise ConfigError(f"depth noise: need 0 <= grazing_start_deg < grazing_end_deg <= 90 "
-                              f"(got {self.grazing_start_deg}, {self.grazing_end_deg})")
+            raise ConfigError(
+                f"depth noise: need 0 <= grazing_start_deg < grazing_end_deg <= 90 "
+                f"(got {self.grazing_start_deg}, {self.grazing_end_deg})"
+            )
         for name in ("edge_dropout", "speckle"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ConfigError(f"depth noise: {name} must be a probability in [0, 1], got {v}")
         if not 0.0 <= self.min_depth_m < self.max_depth_m:
-            raise ConfigError(f"depth noise: need 0 <= min_depth_m < max_depth_m "
-                              f"(got {self.min_depth_m}, {self.max_depth_m})")
+            raise ConfigError(
+                f"depth noise: need 0 <= min_depth_m < max_depth_m (got {self.min_depth_m}, {self.max_depth_m})"
+            )
 
     @classmethod
     def none(cls) -> DepthNoiseConfig:
         """No noise and no dropout (only the range limits stay)."""
-        return cls(subpixel_px=0.0, grazing_start_deg=89.9, grazing_end_deg=90.0, edge_dropout=0.0,
-                   speckle=0.0)
+        return cls(subpixel_px=0.0, grazing_start_deg=89.9, grazing_end_deg=90.0, edge_dropout=0.0, speckle=0.0)
 
 
 @dataclass(frozen=True)
@@ -195,8 +201,9 @@ def transform_points(T: npt.ArrayLike, points: npt.ArrayLike) -> npt.NDArray[np.
     return out
 
 
-def look_at(*, eye: npt.ArrayLike, target: npt.ArrayLike,
-            up: npt.ArrayLike = (0.0, 0.0, 1.0)) -> npt.NDArray[np.float64]:
+def look_at(
+    *, eye: npt.ArrayLike, target: npt.ArrayLike, up: npt.ArrayLike = (0.0, 0.0, 1.0)
+) -> npt.NDArray[np.float64]:
     """Pose ``T_world_cam`` (4, 4) float64 of an optical-frame camera at ``eye`` looking at ``target``.
 
     ``eye``, ``target``, ``up`` (3,) in world coordinates, metres. The camera z axis points at the target,
@@ -233,8 +240,7 @@ def _camera_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
 _RAY_CACHE: dict[CameraIntrinsics, tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]] = {}
 
 
-def _cached_rays_and_inv_norm(intrinsics: CameraIntrinsics
-                              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
+def _cached_rays_and_inv_norm(intrinsics: CameraIntrinsics) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32]]:
     """Camera-frame rays (H, W, 3) float64 (z = 1) and 1 / their lengths (H, W) float32, cached."""
     hit = _RAY_CACHE.get(intrinsics)
     if hit is None:
@@ -250,8 +256,9 @@ def _cached_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
     return _cached_rays_and_inv_norm(intrinsics)[0]
 
 
-def render_depth(meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics,
-                 T_world_cam: npt.ArrayLike) -> RenderResult:
+def render_depth(
+    meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics, T_world_cam: npt.ArrayLike
+) -> RenderResult:
     """Ray-cast the meshes (all in the world frame) from a pinhole camera; noiseless.
 
     ``meshes``: a sequence of ``(vertices (V, 3) metres, world frame, faces (F, 3) int)``; the mesh id of a
@@ -276,8 +283,10 @@ def render_depth(meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics,
             raise RenderError(f"meshes[{i}] faces index outside 0..{V.shape[0] - 1}")
         if not np.all(np.isfinite(V)):
             raise RenderError(f"meshes[{i}] vertices contain non-finite values")
-        gid = scene.add_triangles(o3d.core.Tensor.from_numpy(np.ascontiguousarray(V, dtype=np.float32)),
-                                  o3d.core.Tensor.from_numpy(np.ascontiguousarray(F, dtype=np.uint32)))
+        gid = scene.add_triangles(
+            o3d.core.Tensor.from_numpy(np.ascontiguousarray(V, dtype=np.float32)),
+            o3d.core.Tensor.from_numpy(np.ascontiguousarray(F, dtype=np.uint32)),
+        )
         geometry_ids.append(int(gid))
 
     d_cam, inv_norm = _cached_rays_and_inv_norm(intrinsics)
@@ -319,9 +328,13 @@ def _discontinuity_edges(depth: npt.NDArray[np.float32], jump_m: float) -> npt.N
     return grown
 
 
-def apply_depth_noise(result: RenderResult, *, intrinsics: CameraIntrinsics,
-                      config: DepthNoiseConfig | None = None,
-                      rng: np.random.Generator) -> npt.NDArray[np.float32]:
+def apply_depth_noise(
+    result: RenderResult,
+    *,
+    intrinsics: CameraIntrinsics,
+    config: DepthNoiseConfig | None = None,
+    rng: np.random.Generator,
+) -> npt.NDArray[np.float32]:
     """A noisy, holed depth image from a noiseless render; (H, W) float32 metres, NaN = invalid.
 
     Axial Gaussian noise sigma_z = z^2 * subpixel / (f * b) with f = ``intrinsics.fx``; dropout ramping from
@@ -331,8 +344,9 @@ def apply_depth_noise(result: RenderResult, *, intrinsics: CameraIntrinsics,
     cfg = config or DepthNoiseConfig()
     z = result.depth_m
     if z.shape != (intrinsics.height, intrinsics.width):
-        raise RenderError(f"depth image shape {z.shape} does not match the intrinsics "
-                          f"({intrinsics.height}, {intrinsics.width})")
+        raise RenderError(
+            f"depth image shape {z.shape} does not match the intrinsics ({intrinsics.height}, {intrinsics.width})"
+        )
     valid = np.isfinite(z)
     z64 = np.where(valid, z, 0.0).astype(np.float64)
     sigma = z64 * z64 * (cfg.subpixel_px / (intrinsics.fx * cfg.baseline_m))
@@ -346,7 +360,8 @@ def apply_depth_noise(result: RenderResult, *, intrinsics: CameraIntrinsics,
         # dropout probability: 0 below grazing_start_deg, 1 beyond grazing_end_deg, linear in the angle
         ang = np.rad2deg(np.arccos(np.clip(cos[grazing].astype(np.float64), 0.0, 1.0)))
         keep_p[grazing] = 1.0 - np.clip(
-            (ang - cfg.grazing_start_deg) / (cfg.grazing_end_deg - cfg.grazing_start_deg), 0.0, 1.0)
+            (ang - cfg.grazing_start_deg) / (cfg.grazing_end_deg - cfg.grazing_start_deg), 0.0, 1.0
+        )
     if cfg.edge_dropout > 0.0:
         keep_p[_discontinuity_edges(z, cfg.edge_jump_m)] *= 1.0 - cfg.edge_dropout
     keep_p *= 1.0 - cfg.speckle
@@ -355,9 +370,13 @@ def apply_depth_noise(result: RenderResult, *, intrinsics: CameraIntrinsics,
     return np.where(keep, noisy, np.nan).astype(np.float32)
 
 
-def back_project(depth_m: npt.ArrayLike, intrinsics: CameraIntrinsics, *,
-                 T_world_cam: npt.ArrayLike | None = None,
-                 mask: npt.ArrayLike | None = None) -> npt.NDArray[np.float32]:
+def back_project(
+    depth_m: npt.ArrayLike,
+    intrinsics: CameraIntrinsics,
+    *,
+    T_world_cam: npt.ArrayLike | None = None,
+    mask: npt.ArrayLike | None = None,
+) -> npt.NDArray[np.float32]:
     """Points (N, 3) float32, metres, of the valid pixels of a depth image (row-major pixel order).
 
     ``depth_m`` (H, W) z-depth in metres (NaN, inf or <= 0 = invalid). Points are in the camera optical
@@ -366,8 +385,9 @@ def back_project(depth_m: npt.ArrayLike, intrinsics: CameraIntrinsics, *,
     """
     z = np.asarray(depth_m, dtype=np.float64)
     if z.shape != (intrinsics.height, intrinsics.width):
-        raise RenderError(f"depth image shape {z.shape} does not match the intrinsics "
-                          f"({intrinsics.height}, {intrinsics.width})")
+        raise RenderError(
+            f"depth image shape {z.shape} does not match the intrinsics ({intrinsics.height}, {intrinsics.width})"
+        )
     valid = np.isfinite(z) & (z > 0)
     if mask is not None:
         m = np.asarray(mask, dtype=bool)
@@ -381,10 +401,16 @@ def back_project(depth_m: npt.ArrayLike, intrinsics: CameraIntrinsics, *,
     return pts.astype(np.float32)
 
 
-def render_partial_view(vertices: npt.ArrayLike, faces: npt.ArrayLike, *, intrinsics: CameraIntrinsics,
-                        T_mesh_cam: npt.ArrayLike, noise: DepthNoiseConfig | None = None,
-                        rng: np.random.Generator | None = None,
-                        occluders: Sequence[MeshLike] = ()) -> npt.NDArray[np.float32]:
+def render_partial_view(
+    vertices: npt.ArrayLike,
+    faces: npt.ArrayLike,
+    *,
+    intrinsics: CameraIntrinsics,
+    T_mesh_cam: npt.ArrayLike,
+    noise: DepthNoiseConfig | None = None,
+    rng: np.random.Generator | None = None,
+    occluders: Sequence[MeshLike] = (),
+) -> npt.NDArray[np.float32]:
     """The partial point cloud (N, 3) float32 a depth camera sees of one mesh, in the mesh frame, metres.
 
     ``vertices`` (V, 3) metres and ``faces`` (F, 3) of the mesh, ``T_mesh_cam`` (4, 4) the camera

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Literal, cast
 
 import click
 
-from replay.simulate import FORMATS, SessionConfig, SessionInfo, simulate_session
+from replay.simulate import FORMATS, LogFormat, SessionConfig, SessionInfo, simulate_session
 from virdo_est.errors import ConfigError
 
 _ROLES = ("depth", "camera_info", "wrench", "tf", "tf_static")
@@ -23,16 +24,33 @@ def _topic_overrides(values: tuple[str, ...]) -> dict[str, str]:
     return out
 
 
-def build_config(*, fmt: str, obj: str, frames: int, seed: int, depth_encoding: str, drop_depth: float,
-                 jitter_ms: float, extra_topics: bool, topics: tuple[str, ...], mesh_size: float | None,
-                 overwrite: bool) -> SessionConfig:
+def build_config(
+    *,
+    fmt: str,
+    obj: str,
+    frames: int,
+    seed: int,
+    depth_encoding: str,
+    drop_depth: float,
+    jitter_ms: float,
+    extra_topics: bool,
+    topics: tuple[str, ...],
+    mesh_size: float | None,
+    overwrite: bool,
+) -> SessionConfig:
     """The :class:`SessionConfig` the command line describes (defaults elsewhere)."""
     base = SessionConfig()
     cfg = replace(
-        base, format=fmt, object=obj, frames=frames, seed=seed, overwrite=overwrite,  # type: ignore[arg-type]
-        camera=replace(base.camera, encoding=depth_encoding),  # type: ignore[arg-type]
-        robustness=replace(base.robustness, drop_depth_fraction=drop_depth, jitter_ms=jitter_ms,
-                           extra_topics=extra_topics),
+        base,
+        format=cast("LogFormat", fmt),
+        object=obj,
+        frames=frames,
+        seed=seed,
+        overwrite=overwrite,
+        camera=replace(base.camera, encoding=cast("Literal['16UC1', '32FC1']", depth_encoding)),
+        robustness=replace(
+            base.robustness, drop_depth_fraction=drop_depth, jitter_ms=jitter_ms, extra_topics=extra_topics
+        ),
         topics=replace(base.topics, **_topic_overrides(topics)),
     )
     if mesh_size is not None:
@@ -42,30 +60,77 @@ def build_config(*, fmt: str, obj: str, frames: int, seed: int, depth_encoding: 
 
 @click.command("simulate")
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", type=click.Choice(FORMATS), default="mcap", show_default=True,
-              help="ROS 2 MCAP file, ROS 1 .bag or ROS 2 bag folder.")
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(FORMATS),
+    default="mcap",
+    show_default=True,
+    help="ROS 2 MCAP file, ROS 1 .bag or ROS 2 bag folder.",
+)
 @click.option("--object", "obj", default="spatula", show_default=True, help="Built-in tool name.")
-@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True,
-              help="Depth frames (30 Hz).")
+@click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True, help="Depth frames (30 Hz).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random stream.")
-@click.option("--depth-encoding", type=click.Choice(["16UC1", "32FC1"]), default="16UC1", show_default=True,
-              help="16UC1 millimetres or 32FC1 metres.")
-@click.option("--drop-depth", type=click.FloatRange(0.0, 1.0, max_open=True), default=0.0, show_default=True,
-              help="Fraction of depth frames left out.")
-@click.option("--jitter-ms", type=click.FloatRange(0.0, 100.0), default=0.0, show_default=True,
-              help="Uniform timestamp jitter (stamps and log times), ms.")
+@click.option(
+    "--depth-encoding",
+    type=click.Choice(["16UC1", "32FC1"]),
+    default="16UC1",
+    show_default=True,
+    help="16UC1 millimetres or 32FC1 metres.",
+)
+@click.option(
+    "--drop-depth",
+    type=click.FloatRange(0.0, 1.0, max_open=True),
+    default=0.0,
+    show_default=True,
+    help="Fraction of depth frames left out.",
+)
+@click.option(
+    "--jitter-ms",
+    type=click.FloatRange(0.0, 100.0),
+    default=0.0,
+    show_default=True,
+    help="Uniform timestamp jitter (stamps and log times), ms.",
+)
 @click.option("--extra-topics", is_flag=True, help="Also write unrelated topics.")
-@click.option("--topic", "topics", multiple=True, metavar="ROLE=NAME",
-              help=f"Rename a topic; ROLE is one of {', '.join(_ROLES)}. Repeatable.")
+@click.option(
+    "--topic",
+    "topics",
+    multiple=True,
+    metavar="ROLE=NAME",
+    help=f"Rename a topic; ROLE is one of {', '.join(_ROLES)}. Repeatable.",
+)
 @click.option("--mesh-size", type=float, default=None, help="FEM element size in metres (default 0.0045).")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
-def command(out: Path, *, fmt: str, obj: str, frames: int, seed: int, depth_encoding: str, drop_depth: float,
-            jitter_ms: float, extra_topics: bool, topics: tuple[str, ...], mesh_size: float | None,
-            overwrite: bool) -> None:
+def command(
+    out: Path,
+    *,
+    fmt: str,
+    obj: str,
+    frames: int,
+    seed: int,
+    depth_encoding: str,
+    drop_depth: float,
+    jitter_ms: float,
+    extra_topics: bool,
+    topics: tuple[str, ...],
+    mesh_size: float | None,
+    overwrite: bool,
+) -> None:
     """Write a synthetic session OUT (+ OUT's .truth.npz sidecar): a robot holds a tool, a load deforms it."""
-    cfg = build_config(fmt=fmt, obj=obj, frames=frames, seed=seed, depth_encoding=depth_encoding,
-                       drop_depth=drop_depth, jitter_ms=jitter_ms, extra_topics=extra_topics, topics=topics,
-                       mesh_size=mesh_size, overwrite=overwrite)
+    cfg = build_config(
+        fmt=fmt,
+        obj=obj,
+        frames=frames,
+        seed=seed,
+        depth_encoding=depth_encoding,
+        drop_depth=drop_depth,
+        jitter_ms=jitter_ms,
+        extra_topics=extra_topics,
+        topics=topics,
+        mesh_size=mesh_size,
+        overwrite=overwrite,
+    )
     from tqdm import tqdm
 
     with tqdm(total=frames, unit="frame", desc="simulate", leave=False, disable=None) as bar:
@@ -75,8 +140,10 @@ def command(out: Path, *, fmt: str, obj: str, frames: int, seed: int, depth_enco
 
 def _summary(info: SessionInfo) -> str:
     counts = ", ".join(f"{t} {n}" for t, n in info.message_counts.items())
-    return (f"wrote {info.log_path} ({info.format}, {info.object}, "
-            f"{info.depth_frames_written}/{info.frames} depth frames, {info.duration_s:.2f} s; "
-            f"peak load {info.peak_force_N:.2f} N, max deflection "
-            f"{1000 * info.max_deflection_m:.1f} mm) in {info.wall_s:.1f} s\n"
-            f"truth: {info.truth_path}\nmessages: {counts}")
+    return (
+        f"wrote {info.log_path} ({info.format}, {info.object}, "
+        f"{info.depth_frames_written}/{info.frames} depth frames, {info.duration_s:.2f} s; "
+        f"peak load {info.peak_force_N:.2f} N, max deflection "
+        f"{1000 * info.max_deflection_m:.1f} mm) in {info.wall_s:.1f} s\n"
+        f"truth: {info.truth_path}\nmessages: {counts}"
+    )

@@ -39,8 +39,7 @@ def _cfg(**kw: Any) -> SessionConfig:
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SessionInfo]:
     root = tmp_path_factory.mktemp("sessions")
-    return {fmt: simulate_session(root / f"run_{fmt}", config=_cfg(format=fmt))
-            for fmt in ("mcap", "ros1", "ros2")}
+    return {fmt: simulate_session(root / f"run_{fmt}", config=_cfg(format=fmt)) for fmt in ("mcap", "ros1", "ros2")}
 
 
 def _stamp_ns(header: Any) -> int:
@@ -93,8 +92,10 @@ def test_each_format_reads_back_with_counts_and_types(sessions: dict[str, Sessio
     assert info.log_path.suffix == {"mcap": ".mcap", "ros1": ".bag", "ros2": ""}[fmt]
     types = _types(info.log_path)
     assert types == {
-        DEPTH: "sensor_msgs/msg/Image", INFO: "sensor_msgs/msg/CameraInfo",
-        WRENCH: "geometry_msgs/msg/WrenchStamped", "/tf": "tf2_msgs/msg/TFMessage",
+        DEPTH: "sensor_msgs/msg/Image",
+        INFO: "sensor_msgs/msg/CameraInfo",
+        WRENCH: "geometry_msgs/msg/WrenchStamped",
+        "/tf": "tf2_msgs/msg/TFMessage",
         "/tf_static": "tf2_msgs/msg/TFMessage",
     }
     msgs = _read(info.log_path)
@@ -191,9 +192,20 @@ def test_static_wrench_is_bias_plus_weight_in_the_sensor_frame(sessions: dict[st
     edges = _tf_tree(msgs)
     T_world_sensor = _chain(edges, "world", "base", "flange", "ft_sensor")
     end_static = t["frame_time_ns"][np.argmin(t["frame_static"])]  # first loaded frame
-    w = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z,
-                   m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z]
-                  for _, m in msgs[WRENCH] if _stamp_ns(m.header) < end_static])
+    w = np.array(
+        [
+            [
+                m.wrench.force.x,
+                m.wrench.force.y,
+                m.wrench.force.z,
+                m.wrench.torque.x,
+                m.wrench.torque.y,
+                m.wrench.torque.z,
+            ]
+            for _, m in msgs[WRENCH]
+            if _stamp_ns(m.header) < end_static
+        ]
+    )
     assert len(w) > 50
     assert all(m.header.frame_id == "ft_sensor" for _, m in msgs[WRENCH])
     mass = float(t["mass_kg"])
@@ -202,8 +214,7 @@ def test_static_wrench_is_bias_plus_weight_in_the_sensor_frame(sessions: dict[st
     weight_s = T_world_sensor[:3, :3].T @ np.array([0.0, 0.0, -9.80665 * mass])
     T_st = _chain(edges, "ft_sensor", "tool")
     com_s = T_st[:3, :3] @ t["com_m"] + T_st[:3, 3]
-    expected = np.concatenate([t["ft_bias_force_N"] + weight_s,
-                               t["ft_bias_torque_Nm"] + np.cross(com_s, weight_s)])
+    expected = np.concatenate([t["ft_bias_force_N"] + weight_s, t["ft_bias_torque_Nm"] + np.cross(com_s, weight_s)])
     sem = np.array([0.05] * 3 + [0.002] * 3) / np.sqrt(len(w))
     assert np.all(np.abs(w.mean(axis=0) - expected) < 5 * sem)
     assert abs(np.std(w[:, 0] - w[:, 0].mean()) / 0.05 - 1) < 0.25
@@ -240,15 +251,17 @@ def test_depth_tf_camera_info_and_truth_surface_agree(sessions: dict[str, Sessio
     near_blade = pts_t[(pts_t[:, 0] > 0.16) & (np.abs(pts_t[:, 1]) < 0.04) & (np.abs(pts_t[:, 2]) < 0.05)]
     assert len(near_blade) > 2000
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(t["vertices_m"][i_frame].astype(np.float32)),
-                        o3d.core.Tensor(t["faces"].astype(np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(t["vertices_m"][i_frame].astype(np.float32)), o3d.core.Tensor(t["faces"].astype(np.uint32))
+    )
     dist = scene.compute_distance(o3d.core.Tensor(near_blade.astype(np.float32))).numpy()
     assert np.median(dist) < 1.5e-3
     assert np.percentile(dist, 90) < 4e-3
     # and not on the undeformed one: the deflection is visible in the depth
     scene0 = o3d.t.geometry.RaycastingScene()
-    scene0.add_triangles(o3d.core.Tensor(t["nominal_vertices_m"].astype(np.float32)),
-                         o3d.core.Tensor(t["faces"].astype(np.uint32)))
+    scene0.add_triangles(
+        o3d.core.Tensor(t["nominal_vertices_m"].astype(np.float32)), o3d.core.Tensor(t["faces"].astype(np.uint32))
+    )
     tip_pts = near_blade[near_blade[:, 0] > 0.22]
     d0 = scene0.compute_distance(o3d.core.Tensor(tip_pts.astype(np.float32))).numpy()
     d1 = scene.compute_distance(o3d.core.Tensor(tip_pts.astype(np.float32))).numpy()
@@ -325,8 +338,23 @@ def test_cli_simulate(tmp_path: Path) -> None:
 
     runner = CliRunner()
     out = tmp_path / "cli"
-    res = runner.invoke(main, ["simulate", str(out), "--format", "ros1", "--frames", "10", "--mesh-size",
-                               str(MESH), "--depth-encoding", "32FC1", "--topic", "wrench=/ft/wrench"])
+    res = runner.invoke(
+        main,
+        [
+            "simulate",
+            str(out),
+            "--format",
+            "ros1",
+            "--frames",
+            "10",
+            "--mesh-size",
+            str(MESH),
+            "--depth-encoding",
+            "32FC1",
+            "--topic",
+            "wrench=/ft/wrench",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "wrote" in res.output
     assert (tmp_path / "cli.bag").is_file()

@@ -55,8 +55,7 @@ def test_tilted_plane_depth_matches_the_ray_plane_intersection() -> None:
     V, F = _quad(p0, n, 3.0)
     res = render_depth([(V, F)], intrinsics=K_SMALL, T_world_cam=T)
     uu, vv = np.meshgrid(np.arange(80), np.arange(60))
-    rays = np.stack([(uu - K_SMALL.cx) / K_SMALL.fx, (vv - K_SMALL.cy) / K_SMALL.fy,
-                     np.ones_like(uu, float)], -1)
+    rays = np.stack([(uu - K_SMALL.cx) / K_SMALL.fx, (vv - K_SMALL.cy) / K_SMALL.fy, np.ones_like(uu, float)], -1)
     t_expected = (n @ p0) / (rays @ n)
     np.testing.assert_allclose(res.depth_m, t_expected, rtol=1e-5)
     # back-projection puts every pixel back on the plane, and the pixel grid projects to itself
@@ -75,8 +74,12 @@ def test_world_pose_and_back_projection_round_trip() -> None:
     pts_w = back_project(res.depth_m, K_SMALL, T_world_cam=T)
     assert len(pts_w) > 0.9 * 80 * 60
     np.testing.assert_allclose(pts_w[:, 2], 0.0, atol=1e-5)  # on the floor, in the world frame
-    centre = back_project(np.where(np.isfinite(res.depth_m), res.depth_m, np.nan), K_SMALL, T_world_cam=T,
-                          mask=np.pad(np.ones((1, 1), bool), ((29, 30), (39, 40))))
+    centre = back_project(
+        np.where(np.isfinite(res.depth_m), res.depth_m, np.nan),
+        K_SMALL,
+        T_world_cam=T,
+        mask=np.pad(np.ones((1, 1), bool), ((29, 30), (39, 40))),
+    )
     # the principal ray row 29 col ~39.5: the pixel near it lands near the target
     assert np.linalg.norm(centre[0, :2] - [0.0, 0.05]) < 0.02
 
@@ -133,8 +136,12 @@ def test_grazing_angle_dropout_and_speckle_rates() -> None:
     # fronto-parallel: only speckle drops pixels
     V2, F2 = _quad(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), 20.0)
     res2 = render_depth([(V2, F2)], intrinsics=K, T_world_cam=T)
-    noisy2 = apply_depth_noise(res2, intrinsics=K, config=DepthNoiseConfig(speckle=0.1, edge_dropout=0.0),
-                               rng=np.random.default_rng(1))
+    noisy2 = apply_depth_noise(
+        res2,
+        intrinsics=K,
+        config=DepthNoiseConfig(speckle=0.1, edge_dropout=0.0),
+        rng=np.random.default_rng(1),
+    )
     assert abs(np.mean(np.isnan(noisy2)) - 0.1) < 0.02
 
 
@@ -174,8 +181,9 @@ def test_partial_view_returns_only_the_visible_side_in_the_mesh_frame() -> None:
     pts_occ = render_partial_view(V, F, intrinsics=K, T_mesh_cam=T, occluders=[(occ_V, occ_F)])
     assert 0 < len(pts_occ) < len(pts)
     assert not np.any(pts_occ[:, 0] < 0.099)  # the occluder hides x < 0.1
-    noisy = render_partial_view(V, F, intrinsics=K, T_mesh_cam=T, noise=DepthNoiseConfig(),
-                                rng=np.random.default_rng(0))
+    noisy = render_partial_view(
+        V, F, intrinsics=K, T_mesh_cam=T, noise=DepthNoiseConfig(), rng=np.random.default_rng(0)
+    )
     assert 0.8 * len(pts) < len(noisy) <= len(pts)
     assert np.abs(noisy[:, 2] - 0.01).max() < 0.01
 
