@@ -327,7 +327,9 @@ def refine_object_pose(
     *,
     max_correspondence_m: float = 0.01,
     iterations: int = 50,
-    n_model_samples: int = 5000,
+    n_model_samples: int = 20000,
+    voxel_m: float = 0.002,
+    robust_k_m: float | None = 0.003,
     seed: int = 0,
 ) -> PoseRefinement:
     """Refine the object's pose by point-to-plane ICP of an observed, unloaded cloud against the nominal mesh.
@@ -350,16 +352,27 @@ def refine_object_pose(
     mesh.compute_triangle_normals()
     o3d.utility.random.seed(int(seed))
     target = mesh.sample_points_uniformly(number_of_points=n_model_samples, use_triangle_normal=True)
+    reg_ = o3d.pipelines.registration
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(T_frame_object.inverse().apply(P)))
-    reg = o3d.pipelines.registration.registration_icp(
-        source,
-        target,
-        max_correspondence_m,
-        np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations),
+    if voxel_m > 0:
+        source = source.voxel_down_sample(voxel_m)
+    estimation = (
+        reg_.TransformationEstimationPointToPlane(reg_.TukeyLoss(k=robust_k_m))
+        if robust_k_m is not None
+        else reg_.TransformationEstimationPointToPlane()
     )
-    corr = RigidTransform.from_matrix(np.asarray(reg.transformation))
+    M = np.eye(4)
+    reg = None
+    for d in (max_correspondence_m, max_correspondence_m / 2, max_correspondence_m / 4):
+        reg = reg_.registration_icp(
+            source, target, d, M, estimation, reg_.ICPConvergenceCriteria(max_iteration=iterations)
+        )
+        M = np.asarray(reg.transformation)
+    assert reg is not None
+    U, _, Vt = np.linalg.svd(M[:3, :3])
+    M = M.copy()
+    M[:3, :3] = U @ Vt
+    corr = RigidTransform.from_matrix(M)
     refined = T_frame_object @ corr.inverse()
     return PoseRefinement(
         T_frame_object=refined,

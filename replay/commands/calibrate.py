@@ -24,6 +24,7 @@ from calibration import (
     HandEyeResult,
     ObjectSection,
     PoseRefinement,
+    PreprocessConfig,
     RigidTransform,
     SessionPreprocessor,
     StaticSegmentConfig,
@@ -165,6 +166,7 @@ def calibrate_object_log(
     n_frames: int = 10,
     max_force_N: float = 0.5,
     max_correspondence_m: float = 0.01,
+    box_margin_m: float = 0.01,
 ) -> PoseRefinement:
     """Refine the object's pose in the gripper frame by ICP of the first unloaded frames against the model's
     nominal mesh; write ``[object]`` (and a default ``[crop]`` when there is none) into ``out``."""
@@ -192,18 +194,24 @@ def calibrate_object_log(
     else:
         raise CalibrationError("no [object] pose to start from: give --gripper-frame (the frame the tool is held in)")
     start = base.with_section(object=ObjectSection(parent, guess, name=object_name))
-    pre = SessionPreprocessor(start, nominal_vertices_m=V_m)
+    # a tight box: the unloaded tool has its nominal shape, and the gripper's fingers stay out
+    pre = SessionPreprocessor(start, nominal_vertices_m=V_m, config=PreprocessConfig(box_margin_m=box_margin_m))
     gathered: list[np.ndarray] = []
     used = 0
+    tare_force: np.ndarray | None = None
     with open_log(log) as src:
         sel = select_topics(src, warn=False)
         for fr in aligned_frames(src, sel):
             pre.add_transforms(fr.transforms)
             if fr.camera_info is None and (start.camera is None or start.camera.intrinsics.fx is None):
                 continue
-            if fr.wrench is not None and pre.ft is not None:
-                w = pre.contact_wrench(fr.wrench, stamp_ns=fr.stamp_ns)
-                if float(np.linalg.norm(w.force_N)) > max_force_N:
+            if fr.wrench is not None:
+                if pre.ft is not None:
+                    f = pre.contact_wrench(fr.wrench, stamp_ns=fr.stamp_ns).force_N
+                else:  # no [ft]: the first frame is taken as unloaded (a tare)
+                    tare_force = np.asarray(fr.wrench.force) if tare_force is None else tare_force
+                    f = np.asarray(fr.wrench.force) - tare_force
+                if float(np.linalg.norm(f)) > max_force_N:
                     break  # loading has started: the nominal shape no longer holds
             cloud = pre.object_cloud(fr.depth, fr.camera_info, stamp_ns=fr.stamp_ns)
             if not cloud.empty:

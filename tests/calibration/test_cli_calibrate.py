@@ -139,3 +139,88 @@ def test_calibrate_hand_eye_from_csv(tmp_path: Path) -> None:
     assert (ex.parent, ex.child, ex.setup, ex.n_pairs) == ("base_link", "cam", "eye_to_hand", 20)
     assert ex.transform.distance_to(X) < 1e-6
     assert ex.transform.angle_to(X) < 1e-6
+
+
+def _write_bag(path: Path, msgs: list[tuple[str, str, int, dict[str, Any]]]) -> Path:
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    ts = typestore(2)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns: dict[str, Any] = {}
+        for topic, typ, t_ns, data in sorted(msgs, key=lambda m: m[2]):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ, typestore=ts)
+            w.write(conns[topic], t_ns, serialize(ts, typ, data, ros_version=2))
+    return path
+
+
+def test_calibrate_object_refines_the_pose_by_icp(tmp_path: Path, make_scene: Any) -> None:
+    import open3d as o3d
+
+    from virdo_est.model import ModelConfig, VirdoModel
+    from virdo_est.model.io import save_model
+    from virdo_est.model.virdo import ObjectInfo
+
+    scene = make_scene()
+    intr = scene.intrinsics
+    T_table_camera = scene.T_camera_table.inverse()
+    T_table_object = T_table_camera @ scene.T_camera_object
+    T_gripper_object = RigidTransform(Rotation.from_euler("y", [[90.0]], degrees=True)[0], np.array([0.0, 0, 0.06]))
+    T_table_gripper = T_table_object @ T_gripper_object.inverse()
+    # the model's object table: the ellipsoid's nominal mesh, normalised
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=80)
+    V = np.asarray(sphere.vertices) * scene.semi_axes_m
+    scale = float(np.max(scene.semi_axes_m) * 1.05)
+    obj = ObjectInfo("ellipsoid", np.zeros(3), scale, (V / scale).astype(np.float32),
+                     np.asarray(sphere.triangles, dtype=np.int32))  # fmt: skip
+    model_path = tmp_path / "m.safetensors"
+    save_model(VirdoModel(ModelConfig.profile("cpu"), [obj]), model_path)
+    # the log: static camera, gripper on /tf, 3 identical frames (32FC1 metres: 16UC1's 1 mm steps alone
+    # would tilt this small, coarsely sampled ellipsoid by about 0.5 deg)
+    depth = scene.depth_m.astype("<f4")
+    K = intr.K
+    msgs: list[tuple[str, str, int, dict[str, Any]]] = [
+        ("/tf_static", "tf2_msgs/msg/TFMessage", T_START,
+         {"transforms": [_tf(T_START, "table", "camera_optical", T_table_camera)]}),
+    ]  # fmt: skip
+    for i in range(3):
+        t = T_START + 10_000_000 + i * 33_000_000
+        for dt in (-5_000_000, 5_000_000):
+            msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t + dt,
+                         {"transforms": [_tf(t + dt, "table", "gripper", T_table_gripper)]}))  # fmt: skip
+        msgs.append(("/camera/depth/image_rect_raw", "sensor_msgs/msg/Image", t + 6_000_000, {
+            "header": header_dict(t, "camera_optical"), "height": intr.height, "width": intr.width,
+            "encoding": "32FC1", "is_bigendian": False, "step": intr.width * 4, "data": depth.tobytes(),
+        }))  # fmt: skip
+        msgs.append(("/camera/depth/camera_info", "sensor_msgs/msg/CameraInfo", t + 6_000_001, {
+            "header": header_dict(t, "camera_optical"), "height": intr.height, "width": intr.width,
+            "distortion_model": "plumb_bob", "d": [0.0] * 5, "k": K.ravel().tolist(),
+            "r": np.eye(3).ravel().tolist(), "p": np.hstack([K, np.zeros((3, 1))]).ravel().tolist(),
+            "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+        }))  # fmt: skip
+    log = _write_bag(tmp_path / "obj_log", msgs)
+    guess = T_gripper_object @ RigidTransform.from_rotvec(np.deg2rad([2.0, -1.5, 2.5]), [0.004, -0.003, 0.003])
+    start = tmp_path / "start.toml"
+    from calibration import ObjectSection
+
+    CalibrationFile(object=ObjectSection("gripper", guess, name="ellipsoid")).save(start)
+    out = tmp_path / "calib.toml"
+    res = CliRunner().invoke(main, ["calibrate", "object", str(log), "--model", str(model_path), "--calib",
+                                    str(start), "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    cal = CalibrationFile.load(out)
+    assert cal.object is not None
+    assert cal.object.parent == "gripper"
+    err_m = cal.object.transform.distance_to(T_gripper_object)
+    err_deg = np.rad2deg(cal.object.transform.angle_to(T_gripper_object))
+    assert err_m < 1e-3, err_m
+    assert err_deg < 0.5, (err_deg, err_m)
+    assert err_m < guess.distance_to(T_gripper_object) / 4
+    assert cal.crop is not None
+    assert cal.crop.box.frame == "gripper"
+    # without a starting pose or --gripper-frame: a one-line error
+    res = CliRunner().invoke(main, ["calibrate", "object", str(log), "--model", str(model_path), "--out",
+                                    str(tmp_path / "other.toml")])  # fmt: skip
+    assert res.exit_code == 1
+    assert "--gripper-frame" in res.output
