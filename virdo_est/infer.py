@@ -29,13 +29,17 @@ import enum
 import math
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from virdo_est.errors import ConfigError, VirdoError
+from virdo_est.model.hyper import HypoParams, hypo_forward
+
+if TYPE_CHECKING:
+    from virdo_est.model import VirdoModel
 
 RobustLoss = Literal["none", "huber", "cauchy"]
 
@@ -252,10 +256,14 @@ class LMConfig:
     """The robust loss's threshold in units of σ (outliers beyond it are down-weighted)."""
     initial_damping: float = 1e-3
     """Starting λ of the damped normal equations (H + λ diag(H)) δ = −g."""
-    step_tolerance: float = 1e-2
-    """Converged when the step's squared Mahalanobis length δᵀHδ falls below this (a tenth of a std)."""
-    cost_tolerance: float = 1e-6
-    """… or when the relative cost decrease of an accepted step falls below this."""
+    step_tolerance: float = 0.1
+    """Converged when the Gauss–Newton step's squared Mahalanobis length δᵀHδ (twice the decrease the
+    linearisation predicts, in nats) falls below this: the estimate is within ~0.3 std of the optimum."""
+    cost_tolerance: float = 0.05
+    """… or when an accepted step lowers the cost by less than this (nats of the robust log-likelihood)
+    while the linearisation predicts less than ``stall_decrease`` more (ReLU kinks stall the last steps)."""
+    stall_decrease: float = 1.0
+    """See ``cost_tolerance`` (nats)."""
     max_damping: float = 1e8
     """Give up (DIVERGED) when λ must rise above this to find a decreasing step."""
     covariance_scale: Literal["fixed", "estimate"] = "estimate"
@@ -343,13 +351,14 @@ class LevenbergMarquardtSolver:
             if prior is not None:
                 H = H + prior.precision
                 g = g + prior.precision @ (c - prior.mean)
-            step = _damped_step(H, g, lam)
-            if step is None:
+            gn = _damped_step(H, g, 0.0)
+            step = gn if lam == 0.0 else _damped_step(H, g, lam)
+            if gn is None or step is None:
                 status, message = SolveStatus.DIVERGED, "singular normal equations"
                 break
-            mahal = float(step @ H @ step)
+            mahal = float(gn @ H @ gn)  # twice the decrease the undamped model predicts
             if mahal < cfg.step_tolerance:
-                c = c + step  # within a tenth of a std of the optimum of this linearisation
+                c = c + gn  # within a fraction of a std of the optimum of this linearisation
                 status = SolveStatus.CONVERGED
                 break
             if iterations >= cfg.max_iterations:
@@ -373,13 +382,16 @@ class LevenbergMarquardtSolver:
                     break
             if not accepted:
                 if lam > cfg.max_damping:
-                    status, message = SolveStatus.DIVERGED, "no decreasing step (damping ran away)"
+                    if 0.5 * mahal < cfg.stall_decrease:  # no better point nearby: a (kinked) minimum
+                        status = SolveStatus.CONVERGED
+                    else:
+                        status, message = SolveStatus.DIVERGED, "no decreasing step (damping ran away)"
                 break
-            rel = (cost - cost_t) / max(abs(cost), 1e-300)
+            decrease = cost - cost_t
             c, r, J, cost, w = c_try, r_t, J_t, cost_t, w_t
             lam = lam / 10.0 if lam > 0 else 0.0
-            if rel < cfg.cost_tolerance:
-                status = SolveStatus.CONVERGED
+            if decrease < cfg.cost_tolerance and 0.5 * mahal < cfg.stall_decrease:
+                status = SolveStatus.CONVERGED  # stalled close to the optimum (the model has kinks)
                 break
         n = problem.num_data
         cov = _laplace_covariance(J, w, cfg.noise_sigma, prior=prior)
@@ -441,3 +453,221 @@ def _failed(d: int, status: SolveStatus, message: str, t0: float) -> SolveResult
         status=status, elapsed_s=time.perf_counter() - t0, message=message,
     )
 
+
+
+# --------------------------------------------------------------------------------------------- VIRDO
+
+
+class VirdoLatentProblem(LatentProblem):
+    """The VIRDO latent problem of one frame: residuals ``s(x_i; v)`` at the observed points.
+
+    model: a :class:`~virdo_est.model.VirdoModel` (its weights are read, never changed); ``obj_idx``: the
+    object's index in the model's table; ``theta_o``: θ_o of that object (B = 1), computed once per object by
+    the caller; ``points`` (N, 3) float32, *normalised* object frame; ``force_N`` (3,) newtons, object frame
+    (the fixture's reaction) — required unless ``estimate_force``; ``free_points`` (M, 3) normalised, samples
+    on the camera rays in front of the observed surface, each adding ``free_weight · min(s, 0)``;
+    ``prior`` over the variable v.
+
+    The variable v is c (k,) or, with ``estimate_force=True``, ``[c ; u_N]`` (k + 3): z = fc2([c ; ũ]) with
+    ũ = (u − ū)/σ_u is affine in v, so each hyper-network MLP's hidden pre-activation is ``A v + b`` with A
+    and b computed here once; a linearisation then costs one pass of Ψ_d's last layers with d + 1 columns, a
+    forward-mode pass of D with d tangents and one forward + reverse pass of O.
+    """
+
+    def __init__(
+        self,
+        model: VirdoModel,
+        *,
+        obj_idx: int,
+        theta_o: HypoParams,
+        points: np.ndarray | Tensor,
+        force_N: np.ndarray | None = None,
+        estimate_force: bool = False,
+        free_points: np.ndarray | Tensor | None = None,
+        free_weight: float = 1.0,
+        prior: LatentPrior | None = None,
+    ) -> None:
+        k = model.config.contact_dim
+        m = model.config.force_code_dim
+        pts = points if isinstance(points, Tensor) else torch.as_tensor(np.asarray(points, np.float32))
+        if pts.dim() != 2 or pts.shape[1] != 3:
+            raise InferenceError(f"observed points must be (N, 3), got {tuple(pts.shape)}")
+        free = None
+        if free_points is not None:
+            free = (
+                free_points if isinstance(free_points, Tensor)
+                else torch.as_tensor(np.asarray(free_points, np.float32))
+            )
+            if free.dim() != 2 or free.shape[1] != 3:
+                raise InferenceError(f"free-space points must be (M, 3), got {tuple(free.shape)}")
+            if free.shape[0] == 0:
+                free = None
+        if not estimate_force:
+            if force_N is None:
+                raise InferenceError("force_N is required unless estimate_force=True")
+            u = np.asarray(force_N, dtype=np.float64).reshape(-1)
+            if u.shape != (3,) or not np.all(np.isfinite(u)):
+                raise InferenceError(f"force_N must be 3 finite newtons, got {force_N!r}")
+        self.model = model
+        self.k = k
+        self.estimate_force = bool(estimate_force)
+        self._dim = k + 3 if estimate_force else k
+        self.prior = prior
+        if prior is not None and prior.mean.shape != (self._dim,):
+            raise InferenceError(f"prior mean must be ({self._dim},), got {prior.mean.shape}")
+        self.theta_o = theta_o.detach()
+        self.n_data = int(pts.shape[0])
+        self.n_free = int(free.shape[0]) if free is not None else 0
+        self.free_weight = float(free_weight)
+        x = pts.float() if free is None else torch.cat([pts.float(), free.float()], dim=0)
+        self.x = x.unsqueeze(0).contiguous()  # (1, N + M, 3)
+        with torch.no_grad():
+            fc2 = model.force.fc2
+            Wc = fc2.weight[:, :k].double()  # (m, k)
+            Wu = fc2.weight[:, k:].double()  # (m, 3)
+            b2 = fc2.bias.double()
+            u_mean = model.u_mean.double()
+            u_std = model.u_std.double()
+            alpha = model.object_codes.weight[int(obj_idx)].double()
+            if estimate_force:
+                Wv = torch.cat([Wc, Wu / u_std], dim=1)  # z = Wv v + z0
+                z0 = b2 - Wu @ (u_mean / u_std)
+            else:
+                u_t = torch.as_tensor(u, dtype=torch.float64)
+                Wv = Wc
+                z0 = b2 + Wu @ ((u_t - u_mean) / u_std)
+            A_list, b_list, lasts = [], [], []
+            for net in model.deform_hyper.nets:
+                first: nn.Linear = net[0]  # type: ignore[index]
+                last: nn.Linear = net[2]  # type: ignore[index]
+                W1 = first.weight.double()
+                A_list.append(W1[:, :m] @ Wv)
+                b_list.append(W1[:, :m] @ z0 + W1[:, m:] @ alpha + first.bias.double())
+                lasts.append((last.weight.detach(), last.bias.detach()))
+        self._A = [a.float() for a in A_list]  # per target tensor (hidden, d)
+        self._b = [b.float() for b in b_list]  # (hidden,)
+        self._lasts = lasts
+        self._shapes = model.deform_hyper.shapes
+
+    @property
+    def dim(self) -> int:
+        return self._dim
+
+    @property
+    def num_data(self) -> int:
+        return self.n_data
+
+    # -- θ_d(v) and its tangents
+    def _theta(self, v: Tensor) -> HypoParams:
+        outs = []
+        for A, b, (W, bl) in zip(self._A, self._b, self._lasts, strict=True):
+            outs.append(torch.relu(A @ v + b) @ W.t() + bl)
+        return HypoParams(*self._pack(outs))
+
+    def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:
+        outs, touts = [], []
+        for A, b, (W, bl) in zip(self._A, self._b, self._lasts, strict=True):
+            pre = A @ v + b
+            active = (pre > 0).to(pre.dtype)
+            cols = torch.cat([(pre * active).unsqueeze(1), A * active.unsqueeze(1)], dim=1)  # (hid, 1 + d)
+            res = W @ cols  # (numel, 1 + d)
+            outs.append(res[:, 0] + bl)
+            touts.append(res[:, 1:].t())  # (d, numel)
+        w, bb = self._pack(outs)
+        dw, db = self._pack(touts, tangent=True)
+        return HypoParams(w, bb), HypoParams(dw, db)
+
+    def _pack(
+        self, outs: list[Tensor], *, tangent: bool = False
+    ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+        weights, biases = [], []
+        lead = (outs[0].shape[0],) if tangent else ()
+        for li, (o, i) in enumerate(self._shapes):
+            weights.append(outs[2 * li].reshape(*lead, 1, o, i))
+            biases.append(outs[2 * li + 1].reshape(*lead, 1, o))
+        return tuple(weights), tuple(biases)
+
+    def _finish(self, s: Tensor) -> Tensor:
+        if self.n_free == 0:
+            return s
+        free = torch.clamp(s[self.n_data :], max=0.0) * self.free_weight
+        return torch.cat([s[: self.n_data], free])
+
+    def residuals(self, c: Tensor) -> Tensor:
+        """v (d,) float32 → (N + M,) float32: deformed SDF at the observed points, then free-space terms."""
+        theta_d = self._theta(c.float())
+        x = self.x
+        y = x + hypo_forward(x, theta_d)
+        s = hypo_forward(y, self.theta_o).reshape(-1)
+        return self._finish(s)
+
+    def linearize(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (N + M,) and the exact Jacobian (N + M, d) at v, float64.
+
+        s_i = O(x_i + D(x_i; θ_d(v))): one forward pass of D keeping its activations, ∇O at the displaced
+        points by a hand-written reverse pass, then that cotangent is pulled back through D; at each layer the
+        d tangent weights of θ_d contract with the activations and the back-propagated signal (about six
+        D-passes of work in all, against nine for forward mode).
+        """
+        with torch.no_grad():
+            v = torch.as_tensor(np.asarray(c, dtype=np.float32))
+            theta_d, dtheta = self._theta_with_tangents(v)
+            x = self.x[0]
+            # forward through D, keeping the inputs of every layer and the ReLU masks
+            h = x
+            inputs: list[Tensor] = []
+            masks: list[Tensor] = []
+            L = theta_d.num_layers
+            for i in range(L):
+                inputs.append(h)
+                a = torch.addmm(theta_d.biases[i][0], h, theta_d.weights[i][0].t())
+                if i < L - 1:
+                    mask = a > 0
+                    masks.append(mask)
+                    h = a * mask
+                else:
+                    h = a
+            y = x + h
+            s, delta = _mlp_value_and_input_grad(y, self.theta_o)  # (N,), (N, 3) = ∂s/∂(D out)
+            n, d = x.shape[0], self._dim
+            J = torch.zeros((n, d), dtype=x.dtype)
+            for i in range(L - 1, -1, -1):
+                dW = dtheta.weights[i][:, 0]  # (d, out, in)
+                db = dtheta.biases[i][:, 0]  # (d, out)
+                out_f, in_f = dW.shape[1], dW.shape[2]
+                # Σ_o δ[n, o] (dW_j h_n)[o]  =  Σ_in (δ_n dW_j)[in] h_n[in]
+                if in_f <= out_f:
+                    q = delta @ dW.permute(1, 0, 2).reshape(out_f, d * in_f)  # (N, d·in)
+                    J += torch.einsum("nki,ni->nk", q.reshape(n, d, in_f), inputs[i])
+                else:
+                    p = inputs[i] @ dW.permute(2, 0, 1).reshape(in_f, d * out_f)  # (N, d·out)
+                    J += torch.einsum("nko,no->nk", p.reshape(n, d, out_f), delta)
+                J += delta @ db.t()
+                if i > 0:
+                    delta = (delta @ theta_d.weights[i][0]) * masks[i - 1]
+            if self.n_free:
+                inside = (s[self.n_data :] < 0).to(s.dtype) * self.free_weight
+                J[self.n_data :] *= inside.unsqueeze(1)
+            r = self._finish(s)
+        return r.double().numpy(), J.double().numpy()
+
+
+def _mlp_value_and_input_grad(x: Tensor, params: HypoParams) -> tuple[Tensor, Tensor]:
+    """A scalar-output hypo-network (B = 1) at x (N, 3): value (N,) and its gradient w.r.t. x (N, 3).
+
+    One forward pass keeping the ReLU masks and one hand-written reverse pass (no autograd graph).
+    """
+    h = x
+    masks = []
+    last = params.num_layers - 1
+    for i, (w, b) in enumerate(zip(params.weights, params.biases, strict=True)):
+        h = torch.addmm(b[0], h, w[0].t())
+        if i < last:
+            mask = h > 0
+            masks.append(mask)
+            h = h * mask
+    value = h[:, 0]
+    g = params.weights[last][0].expand(x.shape[0], -1)  # (N, H) = ∂out/∂h_last
+    for i in range(last - 1, -1, -1):
+        g = (g * masks[i]) @ params.weights[i][0]
+    return value, g

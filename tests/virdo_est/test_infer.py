@@ -87,7 +87,7 @@ def test_lm_recovers_codes_within_reported_covariance_chi2() -> None:
 def test_warm_start_needs_no_more_iterations_than_cold() -> None:
     rng = np.random.default_rng(1)
     solver = LevenbergMarquardtSolver(LMConfig(noise_sigma=0.003, max_iterations=30))
-    t = np.linspace(0, 1, 40)
+    t = np.linspace(0, 0.25, 40)  # a smooth sequence: 30 Hz frames of a slow motion
     codes = np.stack([0.4 * np.sin(2 * np.pi * t + ph) for ph in (0, 1, 2, 3)], axis=1)
     prev = None
     warm_its, cold_its = [], []
