@@ -55,6 +55,10 @@ faces                          (F, 3) int32     surface triangles (outward), ind
 nominal_vertices_m             (S, 3)           undeformed surface vertices, metres, tool frame
 vertices_m                     (N, S, 3) f32    deformed surface vertices, metres, tool frame
 deflection_m                   (N, S, 3) f32    ``vertices_m - nominal_vertices_m``
+surface_points_m               (N, P, 3) f32    P points spread uniformly (by area) over the deformed surface,
+                                                the same material points in every frame (use these, not the
+                                                vertices, as the dense truth for Chamfer distances)
+sample_face, sample_bary       (P,) i32, (P, 3) which face and barycentric coordinates each point has
 tip_vertex                     () int64         index of the surface vertex farthest along +x
 tip_deflection_m               (N, 3)           deflection of that vertex
 max_deflection_m               (N,)             max over vertices of ``|deflection|``
@@ -315,6 +319,8 @@ class SessionConfig:
     """``mcap`` (ROS 2 MCAP file), ``ros1`` (``.bag``) or ``ros2`` (rosbag2 folder)."""
     ros2_storage: Literal["sqlite3", "mcap"] = "sqlite3"
     """Storage plugin of the ``ros2`` folder format."""
+    truth_surface_samples: int = 4000
+    """Points per frame spread over the true deformed surface in the sidecar (``surface_points_m``)."""
     mesh_size_m: float = 0.0045
     """FEM element size, metres (the dataset uses 3 mm; 4.5 mm is within ~1 % in deflection and 3× faster)."""
     material: str | None = None
@@ -371,6 +377,8 @@ class SessionConfig:
                 f"got static={ld.static_frac} ramp={ld.ramp_frac} move={ld.move_frac} "
                 f"release={ld.release_frac}"
             )
+        if not isinstance(self.truth_surface_samples, int) or self.truth_surface_samples < 0:
+            raise ConfigError(f"truth_surface_samples must be an integer >= 0, got {self.truth_surface_samples!r}")
         if ld.stations < 1:
             raise ConfigError(f"load.stations must be >= 1, got {ld.stations}")
         if ld.peak_force_N is not None and not (np.isfinite(ld.peak_force_N) and ld.peak_force_N >= 0):
@@ -429,6 +437,30 @@ def truth_path_for(log_path: str | os.PathLike[str]) -> Path:
     if p.suffix in (".mcap", ".bag", ".db3"):
         p = p.with_suffix("")
     return p.with_name(p.name + ".truth.npz")
+
+
+def _surface_samples(
+    V: F64, faces: npt.NDArray[np.int32], n: int, rng: np.random.Generator
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float32]]:
+    """``n`` area-uniform samples on a triangle mesh: face indices (n,) and barycentric coordinates (n, 3)."""
+    tri = V[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(faces), size=n, p=area / area.sum()).astype(np.int32)
+    r1, r2 = np.sqrt(rng.random(n)), rng.random(n)
+    bary = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], axis=1).astype(np.float32)
+    return face, bary
+
+
+def _surface_points(
+    vertices: npt.NDArray[np.float32],
+    faces: npt.NDArray[np.int32],
+    face: npt.NDArray[np.int32],
+    bary: npt.NDArray[np.float32],
+) -> npt.NDArray[np.float32]:
+    """(N, P, 3) points of the samples on each frame's surface (vertices (N, S, 3))."""
+    corners = vertices[:, faces[face]]  # (N, P, 3 corners, 3)
+    out: npt.NDArray[np.float32] = np.einsum("npcd,pc->npd", corners, bary).astype(np.float32)
+    return out
 
 
 def find_truth(log_path: str | os.PathLike[str]) -> Path | None:
@@ -993,7 +1025,7 @@ def simulate_session(
 
     # --- random streams (independent, so e.g. dropping frames does not change the noise) ---
     ss = np.random.SeedSequence(cfg.seed)
-    rng_depth, rng_ft, rng_jit, rng_drop, rng_extra = (np.random.default_rng(s) for s in ss.spawn(5))
+    rng_depth, rng_ft, rng_jit, rng_drop, rng_extra, rng_truth = (np.random.default_rng(s) for s in ss.spawn(6))
 
     # --- timelines (true times, log clock) ---
     n = cfg.frames
@@ -1183,6 +1215,7 @@ def simulate_session(
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
     # --- truth sidecar ---
+    sample_face, sample_bary = _surface_samples(V0, faces, cfg.truth_surface_samples, rng_truth)
     defl = vertices_out - V0[None].astype(np.float32)
     tip = int(np.argmax(V0[:, 0]))
     K = intr.K
@@ -1201,6 +1234,9 @@ def simulate_session(
         "nominal_vertices_m": V0.astype(np.float64),
         "vertices_m": vertices_out,
         "deflection_m": defl.astype(np.float32),
+        "surface_points_m": _surface_points(vertices_out, faces, sample_face, sample_bary),
+        "sample_face": sample_face,
+        "sample_bary": sample_bary,
         "tip_vertex": np.array(tip, dtype=np.int64),
         "tip_deflection_m": (vertices_out[:, tip].astype(np.float64) - V0[tip]),
         "max_deflection_m": np.linalg.norm(defl.astype(np.float64), axis=2).max(axis=1),

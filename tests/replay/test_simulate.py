@@ -179,6 +179,19 @@ def test_truth_sidecar_is_consistent(sessions: dict[str, SessionInfo]) -> None:
     np.testing.assert_allclose(cw[:, 3:], np.cross(p_s, cw[:, :3]), atol=1e-12)
     # u = -R_tool_sensor @ f_contact (docs/interfaces.md F/T convention)
     np.testing.assert_allclose(-(cw[:, :3] @ R_st), t["reaction_N"], atol=1e-12)
+    # the dense truth points lie on each frame's deformed surface and cover it by area
+    import open3d as o3d
+
+    P = t["surface_points_m"]
+    assert P.shape == (n, 4000, 3)
+    i = int(np.argmax(t["max_deflection_m"]))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V[i]), o3d.core.Tensor(t["faces"].astype(np.uint32)))
+    assert scene.compute_distance(o3d.core.Tensor(P[i])).numpy().max() < 1e-6
+    tri = V0[t["faces"]]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    blade = tri[:, :, 0].min(axis=1) > 0.15
+    assert abs(np.mean(blade[t["sample_face"]]) - area[blade].sum() / area.sum()) < 0.03
     # the tip deflection is that of the vertex farthest along +x
     tip = int(t["tip_vertex"])
     assert V0[tip, 0] == V0[:, 0].max()
