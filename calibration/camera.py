@@ -8,7 +8,7 @@ Pixels: (u, v) = (column, row); pixel (u, v) has its centre at integer coordinat
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -173,26 +173,24 @@ def undistort_normalised(xy_distorted: ArrayLike, coefficients: ArrayLike, *, it
 
 
 @lru_cache(maxsize=8)
-def _ray_table(intr: Intrinsics) -> FloatArray:
-    """(H, W, 2) float64 normalised ray coordinates (x/z, y/z) of every pixel (undistorted)."""
+def _ray_table(intr: Intrinsics) -> tuple[FloatArray, FloatArray]:
+    """Normalised ray coordinates x/z and y/z (H, W) float64 of every pixel (undistorted), read-only."""
     u, v = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
     xy = np.stack([(u.ravel() - intr.cx) / intr.fx, (v.ravel() - intr.cy) / intr.fy], axis=1)
     if intr.distorted:
         xy = undistort_normalised(xy, intr.coefficients())
-    return xy.reshape(intr.height, intr.width, 2)
+    x = np.ascontiguousarray(xy[:, 0].reshape(intr.height, intr.width))
+    y = np.ascontiguousarray(xy[:, 1].reshape(intr.height, intr.width))
+    x.setflags(write=False)
+    y.setflags(write=False)
+    return x, y
 
 
 def pixel_rays(intr: Intrinsics, roi: Roi | None = None) -> FloatArray:
-    """Normalised rays (h, w, 2) of the pixels of ``roi`` (the whole image if None); cached per intrinsics."""
+    """Normalised rays (h, w, 2) float64 (x/z, y/z) of the pixels of ``roi`` (the whole image if None)."""
     r = roi or Roi(0, 0, intr.width, intr.height)
-    if not intr.distorted:
-        u = (np.arange(r.u0, r.u1, dtype=np.float64) - intr.cx) / intr.fx
-        v = (np.arange(r.v0, r.v1, dtype=np.float64) - intr.cy) / intr.fy
-        out = np.empty((r.v1 - r.v0, r.u1 - r.u0, 2))
-        out[..., 0] = u[None, :]
-        out[..., 1] = v[:, None]
-        return out
-    return _ray_table(intr)[r.v0 : r.v1, r.u0 : r.u1]
+    x, y = _ray_table(intr)
+    return np.stack([x[r.v0 : r.v1, r.u0 : r.u1], y[r.v0 : r.v1, r.u0 : r.u1]], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -215,11 +213,20 @@ class Roi:
 
 @dataclass(frozen=True)
 class DepthPoints:
-    """Back-projected depth: ``points`` (N, 3) float64 metres, camera optical frame;
-    ``pixels`` (N, 2) int64 (u, v) of each point in the full image."""
+    """Back-projected depth: ``points`` (N, 3) float64 metres, camera optical frame; ``index`` (N,) int64 flat
+    index of each point's pixel inside ``roi`` (row-major); :attr:`pixels` (N, 2) int64 (u, v) in the full
+    image, computed on first use."""
 
     points: FloatArray
-    pixels: NDArray[np.int64] = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    roi: Roi = field(default_factory=lambda: Roi(0, 0, 0, 0))
+
+    @cached_property
+    def pixels(self) -> NDArray[np.int64]:
+        """(N, 2) int64 (u, v) of each point in the full image."""
+        w = max(self.roi.u1 - self.roi.u0, 1)
+        rows, cols = np.divmod(self.index, w)
+        return np.stack([cols + self.roi.u0, rows + self.roi.v0], axis=1).astype(np.int64)
 
 
 def depth_scale_for(depth: NDArray[Any], depth_scale_m: float | None) -> float:
@@ -260,18 +267,33 @@ def depth_to_points(
     scale = depth_scale_for(d, depth_scale_m)
     r = roi or Roi(0, 0, intrinsics.width, intrinsics.height)
     if r.empty:
-        return DepthPoints(np.zeros((0, 3)), np.zeros((0, 2), dtype=np.int64))
-    z = d[r.v0 : r.v1, r.u0 : r.u1].astype(np.float64) * scale
-    valid = np.isfinite(z) & (z >= min_depth_m) & (z <= max_depth_m)
-    rows, cols = np.nonzero(valid)
-    zv = z[rows, cols]
-    rays = pixel_rays(intrinsics, r)[rows, cols]
+        return DepthPoints(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), r)
+    full = r == Roi(0, 0, intrinsics.width, intrinsics.height)
+    sub = d if full else d[r.v0 : r.v1, r.u0 : r.u1]
+    # mask in the image's own dtype (float32 / uint16): NaN fails both comparisons
+    if np.issubdtype(sub.dtype, np.integer):
+        z = sub.ravel()
+        lo = max(int(np.ceil(min_depth_m / scale)), 1)
+        valid = z >= lo
+        if np.isfinite(max_depth_m):
+            valid &= z <= int(np.floor(max_depth_m / scale))
+    else:
+        z = sub.ravel()
+        hi = max_depth_m / scale if np.isfinite(max_depth_m) else np.finfo(np.float64).max
+        valid = (z >= min_depth_m / scale) & (z <= hi)
+    idx = np.flatnonzero(valid)
+    zv = z[idx].astype(np.float64)
+    if scale != 1.0:
+        zv *= scale
+    xt, yt = _ray_table(intrinsics)
+    if not full:
+        xt = xt[r.v0 : r.v1, r.u0 : r.u1]
+        yt = yt[r.v0 : r.v1, r.u0 : r.u1]
     pts = np.empty((len(zv), 3))
-    pts[:, 0] = rays[:, 0] * zv
-    pts[:, 1] = rays[:, 1] * zv
+    np.multiply(xt.ravel()[idx], zv, out=pts[:, 0])
+    np.multiply(yt.ravel()[idx], zv, out=pts[:, 1])
     pts[:, 2] = zv
-    pixels = np.stack([cols + r.u0, rows + r.v0], axis=1).astype(np.int64)
-    return DepthPoints(pts, pixels)
+    return DepthPoints(pts, idx.astype(np.int64, copy=False), r)
 
 
 def project_points(points: ArrayLike, intrinsics: Intrinsics) -> FloatArray:
