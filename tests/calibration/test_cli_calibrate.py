@@ -224,3 +224,36 @@ def test_calibrate_object_refines_the_pose_by_icp(tmp_path: Path, make_scene: An
                                     str(tmp_path / "other.toml")])  # fmt: skip
     assert res.exit_code == 1
     assert "--gripper-frame" in res.output
+
+
+def test_calibrate_hand_eye_from_a_log_with_target_detections(tmp_path: Path) -> None:
+    """Eye-to-hand: base -> gripper on /tf (robot holds still at each pose, then moves); the detector publishes
+    camera -> target on /tf; the camera is not connected to the robot in TF (that is what is calibrated)."""
+    rng = np.random.default_rng(3)
+    X = RigidTransform(Rotation.from_euler("xyz", [160, -10, 80], degrees=True), np.array([0.7, -0.3, 1.0]))
+    Y = RigidTransform(Rotation.from_euler("xyz", [5, 0, -20], degrees=True), np.array([0.0, 0.02, 0.1]))
+    msgs: list[tuple[str, str, int, dict[str, Any]]] = []
+    t = T_START
+    poses = [RigidTransform(Rotation.from_rotvec(rng.uniform(-0.6, 0.6, 3)),
+                            np.array([0.5, 0, 0.4]) + rng.uniform(-0.1, 0.1, 3)) for _ in range(12)]  # fmt: skip
+    for i, A in enumerate(poses):
+        nxt = poses[i + 1] if i + 1 < len(poses) else A
+        for k in range(80):  # 0.6 s still, then 0.2 s moving to the next pose
+            t += 10_000_000
+            pose = A if k < 60 else A.interpolate(nxt, (k - 59) / 20)
+            msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t, {"transforms": [_tf(t, "base", "gripper", pose)]}))
+            if k % 5 == 2:  # detections at 20 Hz, also while moving (those must be dropped)
+                B = X.inverse() @ pose @ Y
+                msgs.append(("/tf", "tf2_msgs/msg/TFMessage", t + 1, {"transforms": [_tf(t, "camera", "target", B)]}))
+    log = _write_bag(tmp_path / "he_log", msgs)
+    out = tmp_path / "calib.toml"
+    res = CliRunner().invoke(main, ["calibrate", "hand-eye", str(log), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    ex = CalibrationFile.load(out).extrinsics
+    assert ex is not None
+    assert (ex.parent, ex.child) == ("base", "camera")
+    assert ex.n_pairs == 12  # one pair per still pose: repeats and in-motion detections dropped
+    assert ex.transform.distance_to(X) < 1e-6
+    res = CliRunner().invoke(main, ["calibrate", "hand-eye", str(log), "--target-frame", "tag", "--out", str(out)])
+    assert res.exit_code == 1
+    assert "camera -> tag" in res.output
