@@ -38,8 +38,9 @@ class DepthImage:
     """A depth image.
 
     ``depth_m`` (H, W) float32, metres, in the camera frame ``frame_id`` (an ``*_optical_frame``: z forward);
-    invalid pixels (0 in the recorded image, or non-finite) are NaN. ``encoding`` is the recorded encoding
-    (``16UC1``/``mono16`` millimetres or ``32FC1`` metres).
+    invalid pixels keep their recorded value, 0 (16UC1) or 0/NaN (32FC1): treat NaN and values <= 0 as
+    invalid (``calibration.depth_to_points`` does). ``encoding`` is the recorded encoding (``16UC1``/``mono16``
+    millimetres or ``32FC1`` metres).
     """
 
     topic: str

@@ -70,9 +70,7 @@ def detect_format(path: Path) -> tuple[str, str]:
         return "ros2", "sqlite3"
     if head.startswith(b"#ROSBAG V"):
         raise LogReadError(f"{path}: ROS bag version {head[9:12]!r} is not supported (only V2.0)")
-    raise LogReadError(
-        f"{path}: unknown log format (expected an MCAP file, a ROS 1 .bag or a rosbag2 directory)"
-    )
+    raise LogReadError(f"{path}: unknown log format (expected an MCAP file, a ROS 1 .bag or a rosbag2 directory)")
 
 
 def open_log(path: str | os.PathLike[str], *, backend: str = "auto") -> LogSource:

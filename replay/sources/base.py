@@ -30,6 +30,13 @@ def one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+def as_log_error(path: Path, what: str, exc: Exception) -> LogReadError:
+    """The one-line :class:`LogReadError` for a library error ``exc`` while doing ``what`` on ``path``."""
+    if isinstance(exc, FileNotFoundError):
+        return LogReadError(f"{path}: no such file ({exc.filename or exc})")
+    return LogReadError(f"{path}: {what}: {one_line(exc)}")
+
+
 @contextlib.contextmanager
 def wrap_errors(path: Path, what: str) -> Iterator[None]:
     """Re-raise any library error as one :class:`LogReadError` line naming ``path`` and ``what`` failed."""

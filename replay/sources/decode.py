@@ -102,10 +102,10 @@ def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
     else:
         rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row), strides=(step, 1))
         pixels = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
-    depth = pixels.astype(np.float32)
-    if scale != 1.0:
-        depth *= np.float32(scale)
-    depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+    # one pass to float32 metres (a copy: the record owns its array); invalid pixels stay as recorded:
+    # 0 in 16UC1, 0/NaN in 32FC1 (consumers treat NaN, 0 and negative depths as invalid)
+    to_m = np.float32(scale)
+    depth = np.multiply(pixels, to_m, dtype=np.float32) if scale != 1.0 else pixels.astype(np.float32)
     return DepthImage(
         topic=topic,
         log_time_ns=log_time_ns,
@@ -152,11 +152,7 @@ def decode_point_cloud(msg: Any, *, topic: str, log_time_ns: int) -> PointCloud:
         offsets.append(int(f.offset))
     dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
     buf = _bytes(msg.data)
-    if (
-        point_step <= 0
-        or row_step < w * point_step
-        or buf.size < (row_step * (h - 1) + w * point_step if h else 0)
-    ):
+    if point_step <= 0 or row_step < w * point_step or buf.size < (row_step * (h - 1) + w * point_step if h else 0):
         raise LogReadError(
             f"topic {topic}: PointCloud2 data of {buf.size} bytes does not fit {w}x{h} points "
             f"(point_step {point_step}, row_step {row_step})"
@@ -168,10 +164,7 @@ def decode_point_cloud(msg: Any, *, topic: str, log_time_ns: int) -> PointCloud:
             a = np.frombuffer(buf[: h * w * point_step].tobytes(), dtype=dt)
         else:
             a = np.concatenate(
-                [
-                    np.frombuffer(buf[r * row_step : r * row_step + w * point_step].tobytes(), dtype=dt)
-                    for r in range(h)
-                ]
+                [np.frombuffer(buf[r * row_step : r * row_step + w * point_step].tobytes(), dtype=dt) for r in range(h)]
             )
         pts = np.stack([a["x"], a["y"], a["z"]], axis=-1).astype(np.float32)
     return PointCloud(

@@ -17,9 +17,9 @@ from mcap.reader import McapReader, make_reader
 from mcap.records import Channel, Schema
 from mcap_ros2.decoder import DecoderFactory
 
-from replay.errors import LogReadError
+from replay.errors import LogReadError, ReplayError
 from replay.records import RawMessage
-from replay.sources.base import LogSource, TopicInfo, one_line, wrap_errors
+from replay.sources.base import LogSource, TopicInfo, as_log_error, one_line, wrap_errors
 from replay.sources.decode import normalize_type
 
 
@@ -114,8 +114,12 @@ class McapSource(LogSource):
                 return
         it = self._reader.iter_messages(topics=names, starting_at=start_ns, ending_before=stop_ns)
         while True:
-            with wrap_errors(self.path, "cannot read messages"):
+            try:
                 item = next(it, None)
+            except ReplayError:
+                raise
+            except Exception as exc:  # per-message try is free; a context manager per message is not
+                raise as_log_error(self.path, "cannot read messages", exc) from exc
             if item is None:
                 return
             schema, channel, message = item

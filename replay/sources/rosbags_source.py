@@ -7,12 +7,12 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from rosbags.highlevel import AnyReader
+from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
-from replay.errors import LogReadError
+from replay.errors import LogReadError, ReplayError
 from replay.records import RawMessage
-from replay.sources.base import LogSource, TopicInfo, one_line, wrap_errors
+from replay.sources.base import LogSource, TopicInfo, as_log_error, one_line, wrap_errors
 from replay.sources.decode import normalize_type
 
 
@@ -32,9 +32,7 @@ def _qos_mismatch(reader: AnyReader) -> bool:
         for conn in meta_conns:
             if conn.msgcount == 0:
                 continue
-            if not any(
-                x.topic == conn.topic and x.msgtype == conn.msgtype and x.ext == conn.ext for x in stored
-            ):
+            if not any(x.topic == conn.topic and x.msgtype == conn.msgtype and x.ext == conn.ext for x in stored):
                 return True
     return False
 
@@ -77,8 +75,16 @@ class RosbagsSource(LogSource):
     def _open(self, path: Path) -> AnyReader:
         with wrap_errors(self.path, f"cannot open {self.format} log"), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
-            reader.open()
+            try:
+                reader = AnyReader([path])
+                reader.open()
+            except AnyReaderError as exc:
+                if "no type definitions" not in str(exc):
+                    raise
+                # an old rosbag2 bag without embedded definitions: fall back to the Humble types (loading that
+                # typestore costs ~0.7 s, so only here)
+                reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+                reader.open()
         return reader
 
     @property
@@ -121,14 +127,16 @@ class RosbagsSource(LogSource):
             return
         it = self._reader.messages(connections=conns, start=start_ns, stop=stop_ns)
         while True:
-            with wrap_errors(self.path, "cannot read messages"):
+            try:
                 item = next(it, None)
+            except ReplayError:
+                raise
+            except Exception as exc:  # per-message try is free; a context manager per message is not
+                raise as_log_error(self.path, "cannot read messages", exc) from exc
             if item is None:
                 return
             conn, t_ns, data = item
-            yield RawMessage(
-                topic=conn.topic, msgtype=normalize_type(conn.msgtype), log_time_ns=int(t_ns), data=data
-            )
+            yield RawMessage(topic=conn.topic, msgtype=normalize_type(conn.msgtype), log_time_ns=int(t_ns), data=data)
 
     def decode(self, raw: RawMessage) -> Any:
         conn = self._conns[raw.topic][0]

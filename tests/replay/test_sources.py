@@ -63,8 +63,10 @@ def check_session(path: Path, s: Session, *, backend: str = "auto") -> None:
             assert rec.frame_id == "camera_depth_optical_frame"
             assert rec.depth_m.dtype == np.float32
             assert rec.depth_m.shape == mm.shape
-            expected = np.where(mm == 0, np.nan, mm / 1000.0)
-            np.testing.assert_allclose(rec.depth_m, expected, rtol=1e-6, equal_nan=True)
+            valid = mm > 0
+            np.testing.assert_allclose(rec.depth_m[valid], mm[valid] / 1000.0, rtol=1e-6)
+            assert np.all(~(rec.depth_m[~valid] > 0))  # invalid stays invalid: 0 or NaN
+            assert (~valid).sum() >= 1
         infos = list(log.messages([INFO_TOPIC]))
         assert len(infos) == s.n_frames
         assert isinstance(infos[0], CameraInfo)
