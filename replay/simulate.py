@@ -15,7 +15,8 @@ The scene (world frame: z up, metres; the table top is the plane z = 0):
   elements (:class:`virdo_est.dataset.fem.ElasticModel`, factorised once): the path is sampled by a few
   load *stations* (surface patches), each solved once for unit forces; at any time the load is split
   linearly between the two neighbouring stations, which is itself an exact linear FEM load case, so every
-  frame's shape is exact for the load it reports (no approximation beyond linear elasticity). The tool's
+  frame's shape is exact for the load it reports (no approximation beyond linear elasticity). The
+  pushing object itself is not rendered (nothing but the tool, gripper and table is in the depth images). The tool's
   own weight is not applied to the FEM (the nominal shape is unsagged), but it is in the F/T reading.
 * A depth camera is static in the world (``camera_link`` and ``camera_depth_optical_frame``, REP-103,
   optical z forward). Depth 640 × 480 at 30 Hz, rendered with open3d raycasting (:mod:`virdo_est.render`)
@@ -1210,85 +1211,85 @@ def simulate_session(
         finally:
             writer.close()
         timings["write"] += time.perf_counter() - t2
+        # --- truth sidecar ---
+        sample_face, sample_bary = _surface_samples(V0, faces, cfg.truth_surface_samples, rng_truth)
+        defl = vertices_out - V0[None].astype(np.float32)
+        tip = int(np.argmax(V0[:, 0]))
+        K = intr.K
+        truth: dict[str, Any] = {
+            "format": np.array("virdo-est-session-truth"),
+            "version": np.array(1, dtype=np.int64),
+            "object": np.array(cfg.object),
+            "material": np.array(solver.material.name),
+            "frame_time_ns": frame_t,
+            "frame_stamp_ns": frame_stamp,
+            "frame_log_time_ns": frame_log,
+            "frame_written": written,
+            "frame_static": (frame_t - start) / duration < load.t_static,
+            "frame_loaded": fr_mag > 0,
+            "faces": faces,
+            "nominal_vertices_m": V0.astype(np.float64),
+            "vertices_m": vertices_out,
+            "deflection_m": defl.astype(np.float32),
+            "surface_points_m": _surface_points(vertices_out, faces, sample_face, sample_bary),
+            "sample_face": sample_face,
+            "sample_bary": sample_bary,
+            "tip_vertex": np.array(tip, dtype=np.int64),
+            "tip_deflection_m": (vertices_out[:, tip].astype(np.float64) - V0[tip]),
+            "max_deflection_m": np.linalg.norm(defl.astype(np.float64), axis=2).max(axis=1),
+            "contact_force_N": fr_forces,
+            "contact_point_m": fr_pts,
+            "contact_point_nominal_m": fr_pts_nom,
+            "contact_wrench_sensor": fr_wrench,
+            "reaction_N": -fr_forces,
+            "fem_reaction_N": fem_reaction,
+            "fem_reaction_moment_sensor_Nm": fem_moment_sensor,
+            "station_points_m": load.station_points,
+            "ft_time_ns": ft_t,
+            "ft_wrench": ft_true,
+            "ft_bias_force_N": bias[:3].copy(),
+            "ft_bias_torque_Nm": bias[3:].copy(),
+            "ft_noise_force_N": np.array(cfg.ft.noise_force_N),
+            "ft_noise_torque_Nm": np.array(cfg.ft.noise_torque_Nm),
+            "mass_kg": np.array(mass),
+            "com_m": com,
+            "com_sensor_m": com_s,
+            "gravity_world_m_s2": g_world,
+            "camera_K": K,
+            "camera_width": np.array(intr.width, dtype=np.int64),
+            "camera_height": np.array(intr.height, dtype=np.int64),
+            "T_world_base": rig.T_world_base,
+            "T_base_flange": rig.T_base_flange,
+            "T_flange_sensor": rig.T_flange_sensor,
+            "T_sensor_tool": rig.T_sensor_tool,
+            "T_world_tool": rig.T_world_tool,
+            "T_world_camera_link": rig.T_world_link,
+            "T_camera_link_optical": rig.T_link_optical,
+            "T_world_optical": rig.T_world_optical,
+            "T_optical_tool": _inv(rig.T_world_optical) @ rig.T_world_tool,
+            "frame_names": np.array(
+                [
+                    names.world,
+                    names.base,
+                    names.flange,
+                    names.ft_sensor,
+                    names.tool,
+                    names.camera_link,
+                    names.camera_optical,
+                ]
+            ),
+            "topics": np.array([topics.depth, topics.camera_info, topics.wrench, topics.tf, topics.tf_static]),
+            "depth_encoding": np.array(cfg.camera.encoding),
+            "seed": np.array(cfg.seed, dtype=np.int64),
+            "mesh_size_m": np.array(tool.tet_mesh.size_m),
+            "E_Pa": np.array(solver.material.E_Pa),
+            "nu": np.array(solver.material.nu),
+        }
+        _save_npz_atomic(truth_path, truth)
+        # the log last: a log never appears without its truth sidecar
         _replace(tmp_log, log_path)
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
-
-    # --- truth sidecar ---
-    sample_face, sample_bary = _surface_samples(V0, faces, cfg.truth_surface_samples, rng_truth)
-    defl = vertices_out - V0[None].astype(np.float32)
-    tip = int(np.argmax(V0[:, 0]))
-    K = intr.K
-    truth: dict[str, Any] = {
-        "format": np.array("virdo-est-session-truth"),
-        "version": np.array(1, dtype=np.int64),
-        "object": np.array(cfg.object),
-        "material": np.array(solver.material.name),
-        "frame_time_ns": frame_t,
-        "frame_stamp_ns": frame_stamp,
-        "frame_log_time_ns": frame_log,
-        "frame_written": written,
-        "frame_static": (frame_t - start) / duration < load.t_static,
-        "frame_loaded": fr_mag > 0,
-        "faces": faces,
-        "nominal_vertices_m": V0.astype(np.float64),
-        "vertices_m": vertices_out,
-        "deflection_m": defl.astype(np.float32),
-        "surface_points_m": _surface_points(vertices_out, faces, sample_face, sample_bary),
-        "sample_face": sample_face,
-        "sample_bary": sample_bary,
-        "tip_vertex": np.array(tip, dtype=np.int64),
-        "tip_deflection_m": (vertices_out[:, tip].astype(np.float64) - V0[tip]),
-        "max_deflection_m": np.linalg.norm(defl.astype(np.float64), axis=2).max(axis=1),
-        "contact_force_N": fr_forces,
-        "contact_point_m": fr_pts,
-        "contact_point_nominal_m": fr_pts_nom,
-        "contact_wrench_sensor": fr_wrench,
-        "reaction_N": -fr_forces,
-        "fem_reaction_N": fem_reaction,
-        "fem_reaction_moment_sensor_Nm": fem_moment_sensor,
-        "station_points_m": load.station_points,
-        "ft_time_ns": ft_t,
-        "ft_wrench": ft_true,
-        "ft_bias_force_N": bias[:3].copy(),
-        "ft_bias_torque_Nm": bias[3:].copy(),
-        "ft_noise_force_N": np.array(cfg.ft.noise_force_N),
-        "ft_noise_torque_Nm": np.array(cfg.ft.noise_torque_Nm),
-        "mass_kg": np.array(mass),
-        "com_m": com,
-        "com_sensor_m": com_s,
-        "gravity_world_m_s2": g_world,
-        "camera_K": K,
-        "camera_width": np.array(intr.width, dtype=np.int64),
-        "camera_height": np.array(intr.height, dtype=np.int64),
-        "T_world_base": rig.T_world_base,
-        "T_base_flange": rig.T_base_flange,
-        "T_flange_sensor": rig.T_flange_sensor,
-        "T_sensor_tool": rig.T_sensor_tool,
-        "T_world_tool": rig.T_world_tool,
-        "T_world_camera_link": rig.T_world_link,
-        "T_camera_link_optical": rig.T_link_optical,
-        "T_world_optical": rig.T_world_optical,
-        "T_optical_tool": _inv(rig.T_world_optical) @ rig.T_world_tool,
-        "frame_names": np.array(
-            [
-                names.world,
-                names.base,
-                names.flange,
-                names.ft_sensor,
-                names.tool,
-                names.camera_link,
-                names.camera_optical,
-            ]
-        ),
-        "topics": np.array([topics.depth, topics.camera_info, topics.wrench, topics.tf, topics.tf_static]),
-        "depth_encoding": np.array(cfg.camera.encoding),
-        "seed": np.array(cfg.seed, dtype=np.int64),
-        "mesh_size_m": np.array(tool.tet_mesh.size_m),
-        "E_Pa": np.array(solver.material.E_Pa),
-        "nu": np.array(solver.material.nu),
-    }
-    _save_npz_atomic(truth_path, truth)
 
     all_log = [int(start - 1_000_000), int(frame_log[written].max()), int(ft_log.max()), int(tf_t.max() + 500_000)]
     return SessionInfo(

@@ -301,11 +301,13 @@ def test_robustness_options(tmp_path: Path) -> None:
     base = _cfg(format="ros2", frames=20)
     cfg = replace(
         base,
+        ros2_storage="mcap",
         camera=replace(base.camera, encoding="32FC1", width=160, height=120, focal_px=154.0),
         topics=replace(base.topics, depth="/rig/depth", wrench="/wrist/ft"),
         robustness=RobustnessConfig(drop_depth_fraction=0.25, jitter_ms=2.0, extra_topics=True),
     )
     info = simulate_session(tmp_path / "robust", config=cfg)
+    assert sorted(q.suffix for q in info.log_path.iterdir()) == [".mcap", ".yaml"]  # rosbag2, MCAP storage
     types = _types(info.log_path)
     assert types["/rig/depth"] == "sensor_msgs/msg/Image"
     assert types["/wrist/ft"] == "geometry_msgs/msg/WrenchStamped"
@@ -344,6 +346,17 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path, sessions: dict[str, Sessi
     with pytest.raises(SimulationError, match="does not exist"):
         simulate_session(tmp_path / "no" / "x", config=_cfg())
     assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
+def test_interrupted_simulation_leaves_nothing(tmp_path: Path) -> None:
+    def interrupt(done: int, total: int) -> None:
+        if done == 5:
+            raise KeyboardInterrupt
+
+    for fmt in ("mcap", "ros2"):
+        with pytest.raises(KeyboardInterrupt):
+            simulate_session(tmp_path / "cut", config=_cfg(format=fmt), progress=interrupt)
+        assert list(tmp_path.iterdir()) == []
 
 
 def test_cli_simulate(tmp_path: Path) -> None:
