@@ -52,6 +52,8 @@ SCENE_UPDATE = "foxglove_msgs/msg/SceneUpdate"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
 LATENT_STATE = "virdo_est_msgs/msg/LatentState"
 
+MESH_ENTITY_ID = "virdo_est/mesh"
+MESH_COLOR = (0.6, 0.6, 0.6, 1.0)
 _SURFACE_FIELDS = ("x", "y", "z", "dx", "dy", "dz", "deflection")
 _SURFACE_DTYPE = np.dtype([(n, "<f4") for n in _SURFACE_FIELDS])
 
@@ -66,6 +68,78 @@ def register_msgdefs(ts: Typestore) -> Typestore:
         types.update(get_types_from_msg(entry.read_text(), f"{pkg}/msg/{name}"))
     ts.register(types)
     return ts
+
+
+def _mesh_metadata(out: FrameOutput) -> list[tuple[str, str]]:
+    return [("status", out.status), ("frame_index", str(out.index))]
+
+
+class _Wire:
+    """A minimal serializer: ROS 2 CDR (little-endian, 4-byte encapsulation header, natural alignment relative
+    to the payload) or ROS 1 (packed little-endian, strings without NUL, Time as two uint32)."""
+
+    def __init__(self, *, ros2: bool) -> None:
+        self.ros2 = ros2
+        self.parts: list[bytes] = [b"\x00\x01\x00\x00"] if ros2 else []
+        self.n = 0  # payload bytes so far
+
+    def _put(self, b: bytes, align: int) -> None:
+        if self.ros2 and align > 1 and self.n % align:
+            pad = align - self.n % align
+            self.parts.append(b"\x00" * pad)
+            self.n += pad
+        self.parts.append(b)
+        self.n += len(b)
+
+    def u8(self, v: int) -> None:
+        self._put(bytes([v]), 1)
+
+    def u32(self, v: int) -> None:
+        self._put(int(v).to_bytes(4, "little"), 4)
+
+    def i32(self, v: int) -> None:
+        self._put(int(v).to_bytes(4, "little", signed=True), 4)
+
+    def time(self, t_ns: int) -> None:
+        sec, nsec = divmod(int(t_ns), 1_000_000_000)
+        if self.ros2:  # builtin_interfaces/Time: int32 sec, uint32 nanosec
+            self.i32(sec)
+        else:  # ROS 1 time: uint32 secs, uint32 nsecs
+            self.u32(sec)
+        self.u32(nsec)
+
+    def duration(self, t_ns: int) -> None:
+        sec, nsec = divmod(int(t_ns), 1_000_000_000)
+        self.i32(sec)
+        if self.ros2:  # builtin_interfaces/Duration: int32 sec, uint32 nanosec
+            self.u32(nsec)
+        else:  # ROS 1 duration: int32 secs, int32 nsecs
+            self.i32(nsec)
+
+    def string(self, s: str) -> None:
+        raw = s.encode()
+        if self.ros2:
+            self.u32(len(raw) + 1)
+            self._put(raw + b"\x00", 1)
+        else:
+            self.u32(len(raw))
+            self._put(raw, 1)
+
+    def f64s(self, a: np.ndarray) -> None:
+        if a.size:
+            self._put(np.ascontiguousarray(a, dtype="<f8").tobytes(), 8)
+
+    def seq_f64(self, rows: np.ndarray) -> None:
+        self.u32(rows.shape[0])
+        self.f64s(rows)
+
+    def seq_u32(self, a: np.ndarray) -> None:
+        self.u32(a.size)
+        if a.size:
+            self._put(np.ascontiguousarray(a, dtype="<u4").tobytes(), 4)
+
+    def bytes(self) -> bytes:
+        return b"".join(self.parts)
 
 
 def _ros1_name(typename: str) -> str:
@@ -103,6 +177,73 @@ class _Encoder:
         raw = self.ts.serialize_cdr(msg, typename) if self.ros_version == 2 else self.ts.serialize_ros1(msg, typename)
         return bytes(raw)
 
+    def mesh_colors(self, out: FrameOutput) -> np.ndarray:
+        """(V, 4) float64 RGBA in [0, 1] by deflection magnitude."""
+        mag = out.deflection_norm_m
+        scale = self.scale if self.scale is not None else max(float(mag.max(initial=0.0)), 1e-6)
+        return deflection_colors(mag, scale_m=scale).astype(np.float64) / 255.0
+
+    def mesh_dict(self, out: FrameOutput) -> dict[str, Any]:
+        """The ``foxglove_msgs/SceneUpdate`` of one frame as a nested dict (the reference encoding)."""
+        rgba = self.mesh_colors(out)
+        P, C = self._Point, self._Color
+        entity = {
+            "timestamp": time_dict(out.stamp_ns),
+            "frame_id": out.frame_id,
+            "id": MESH_ENTITY_ID,
+            "lifetime": {"sec": 0, "nanosec": 0},
+            "frame_locked": True,
+            "metadata": [{"key": k, "value": v} for k, v in _mesh_metadata(out)],
+            "arrows": [],
+            "cubes": [],
+            "spheres": [],
+            "cylinders": [],
+            "lines": [],
+            "triangles": [
+                {
+                    "pose": {
+                        "position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                    },
+                    "points": [P(x=x, y=y, z=z) for x, y, z in out.vertices_m.astype(np.float64).tolist()],
+                    "color": dict(zip("rgba", MESH_COLOR, strict=True)),
+                    "colors": [C(r=r, g=g, b=b, a=a) for r, g, b, a in rgba.tolist()],
+                    "indices": out.faces.astype(np.uint32).ravel(),
+                }
+            ],
+            "texts": [],
+            "models": [],
+        }
+        return {"deletions": [], "entities": [entity]}
+
+    def mesh_bytes(self, out: FrameOutput) -> bytes:
+        """The serialized ``SceneUpdate`` of :meth:`mesh_dict`, written with numpy (≈50x faster than building
+        10k point objects; tests check it is byte-identical to rosbags' serialisation of the dict)."""
+        w = _Wire(ros2=self.ros_version == 2)
+        w.u32(0)  # deletions
+        w.u32(1)  # entities
+        w.time(out.stamp_ns)
+        w.string(out.frame_id)
+        w.string(MESH_ENTITY_ID)
+        w.duration(0)
+        w.u8(1)  # frame_locked
+        meta = _mesh_metadata(out)
+        w.u32(len(meta))
+        for k, v in meta:
+            w.string(k)
+            w.string(v)
+        for _ in range(5):  # arrows, cubes, spheres, cylinders, lines
+            w.u32(0)
+        w.u32(1)  # triangles
+        w.f64s(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))  # pose
+        w.seq_f64(out.vertices_m.astype(np.float64))
+        w.f64s(np.array(MESH_COLOR))
+        w.seq_f64(self.mesh_colors(out))
+        w.seq_u32(out.faces.astype(np.uint32).ravel())
+        w.u32(0)  # texts
+        w.u32(0)  # models
+        return w.bytes()
+
     def encode(self, out: FrameOutput) -> list[tuple[str, bytes]]:
         """(topic, serialized bytes) of every estimate message of one frame."""
         p = self.prefix
@@ -136,41 +277,7 @@ class _Encoder:
                 ),
             )
         ]
-        scale = self.scale if self.scale is not None else max(float(mag.max(initial=0.0)), 1e-6)
-        rgba = deflection_colors(mag, scale_m=scale).astype(np.float64) / 255.0
-        P, C = self._Point, self._Color
-        identity = {
-            "position": {"x": 0.0, "y": 0.0, "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-        }
-        entity = {
-            "timestamp": time_dict(out.stamp_ns),
-            "frame_id": out.frame_id,
-            "id": "virdo_est/mesh",
-            "lifetime": {"sec": 0, "nanosec": 0},
-            "frame_locked": True,
-            "metadata": [
-                {"key": "status", "value": out.status},
-                {"key": "frame_index", "value": str(out.index)},
-            ],
-            "arrows": [],
-            "cubes": [],
-            "spheres": [],
-            "cylinders": [],
-            "lines": [],
-            "triangles": [
-                {
-                    "pose": identity,
-                    "points": [P(x=x, y=y, z=z) for x, y, z in out.vertices_m.astype(np.float64).tolist()],
-                    "color": {"r": 0.6, "g": 0.6, "b": 0.6, "a": 1.0},
-                    "colors": [C(r=r, g=g, b=b, a=a) for r, g, b, a in rgba.tolist()],
-                    "indices": out.faces.astype(np.uint32).ravel(),
-                }
-            ],
-            "texts": [],
-            "models": [],
-        }
-        msgs.append((f"{p}/mesh", self._ser(SCENE_UPDATE, {"deletions": [], "entities": [entity]})))
+        msgs.append((f"{p}/mesh", self.mesh_bytes(out)))
         if out.wrench_force_N is not None and out.wrench_torque_Nm is not None:
             f, t = out.wrench_force_N, out.wrench_torque_Nm
             msgs.append(

@@ -374,3 +374,34 @@ def test_rerun_rejects_changing_topology(make_session: MakeSession, tmp_path: Pa
         sink.write(outputs[0])
         sink.write(other)
     assert not path.exists()
+
+
+@pytest.mark.parametrize("ros_version", [1, 2])
+@pytest.mark.parametrize(
+    ("n_vertices", "status", "frame_id"), [(1, "x", "t"), (7, "converged", "wérkzeug"), (500, "", "")]
+)
+def test_fast_mesh_encoding_is_byte_identical_to_rosbags(
+    ros_version: int, n_vertices: int, status: str, frame_id: str
+) -> None:
+    from replay.sinks.mcap_sink import SCENE_UPDATE, _Encoder
+
+    rng = np.random.default_rng(n_vertices)
+    v = rng.normal(size=(n_vertices, 3)).astype(np.float32)
+    out = FrameOutput(
+        index=n_vertices,
+        log_time_ns=5,
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id=frame_id,
+        vertices_m=v,
+        faces=rng.integers(0, n_vertices, size=(2 * n_vertices + 1, 3)),
+        deflection_m=0.01 * v,
+        latent=np.zeros(2),
+        latent_cov=np.eye(2),
+        status=status,
+        flagged=False,
+        residual=0.0,
+        iterations=0,
+    )
+    enc = _Encoder(ros_version, "/virdo_est", None)
+    reference = enc._ser(SCENE_UPDATE, enc.mesh_dict(out))  # rosbags' own serializer on the full message
+    assert enc.mesh_bytes(out) == reference
