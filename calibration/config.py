@@ -75,6 +75,8 @@ class CropSection:
 
     box: CropBox
     config: CropConfig = field(default_factory=CropConfig)
+    exclude: tuple[CropBox, ...] = ()
+    """Boxes in ``box.frame`` whose points are dropped (``[[crop.exclude]]``: ``center_m``, ``half_extent_m``)."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,7 @@ _FORMS = {
     "vec3": "a list of 3 numbers",
     "vec4": "a list of 4 numbers",
     "floats": "a list of numbers",
+    "tables": "an array of tables",
 }
 
 
@@ -117,7 +120,9 @@ def _check(where: str, table: Any, schema: dict[str, tuple[str, bool]]) -> dict[
             continue
         v = table[key]
         ok: bool
-        if kind == "str":
+        if kind == "tables":
+            ok = isinstance(v, list) and all(isinstance(x, dict) for x in v)
+        elif kind == "str":
             ok = isinstance(v, str)
         elif kind == "int":
             ok = isinstance(v, int) and not isinstance(v, bool)
@@ -170,10 +175,18 @@ _FT = {
     "residual_torque_Nm": ("float", False),
 }  # fmt: skip
 _CROP = {
-    "frame": ("str", True), "center_m": ("vec3", True), "half_extent_m": ("vec3", True),
-    "voxel_m": ("float", False), "outlier_neighbors": ("int", False), "outlier_std_ratio": ("float", False),
-    "table_margin_m": ("float", False), "min_depth_m": ("float", False), "max_depth_m": ("float", False),
-}  # fmt: skip
+    "frame": ("str", True),
+    "center_m": ("vec3", True),
+    "half_extent_m": ("vec3", True),
+    "voxel_m": ("float", False),
+    "outlier_neighbors": ("int", False),
+    "outlier_std_ratio": ("float", False),
+    "table_margin_m": ("float", False),
+    "min_depth_m": ("float", False),
+    "max_depth_m": ("float", False),
+    "exclude": ("tables", False),
+}
+_EXCLUDE = {"center_m": ("vec3", True), "half_extent_m": ("vec3", True)}  # fmt: skip
 _OBJECT = {
     "parent": ("str", True), "translation_m": ("vec3", True), "quaternion_xyzw": ("vec4", True),
     "name": ("str", False), "fitness": ("float", False), "inlier_rmse_m": ("float", False),
@@ -266,7 +279,11 @@ class CalibrationFile:
             r = _check("crop", data["crop"], _CROP)
             box = _rebuild("crop", CropBox, center_m=r.pop("center_m"), half_extent_m=r.pop("half_extent_m"),
                            frame=r.pop("frame"))  # fmt: skip
-            crop = CropSection(box, CropConfig(**r))
+            excl = []
+            for i, t in enumerate(r.pop("exclude", [])):
+                e = _check(f"crop.exclude[{i}]", t, _EXCLUDE)
+                excl.append(_rebuild(f"crop.exclude[{i}]", CropBox, frame=box.frame, **e))
+            crop = CropSection(box, _rebuild("crop", CropConfig, **r), tuple(excl))
         if "object" in data:
             o = _check("object", data["object"], _OBJECT)
             T = _transform("object", o.pop("translation_m"), o.pop("quaternion_xyzw"))
@@ -309,6 +326,10 @@ class CalibrationFile:
                 "half_extent_m": _vec(c.box.half_extent_m),
                 **cfg,
             })  # fmt: skip
+            if c.exclude:
+                out["crop"]["exclude"] = [
+                    {"center_m": _vec(e.center_m), "half_extent_m": _vec(e.half_extent_m)} for e in c.exclude
+                ]
         if self.object is not None:
             o = self.object
             out["object"] = _finite({

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -45,6 +46,13 @@ class CropBox:
         h.setflags(write=False)
         object.__setattr__(self, "center_m", c)
         object.__setattr__(self, "half_extent_m", h)
+
+    @classmethod
+    def from_bounds(cls, lo_m: ArrayLike, hi_m: ArrayLike, *, frame: str = "") -> CropBox:
+        """The box with corners ``lo_m`` (3,) and ``hi_m`` (3,), metres, in ``frame``."""
+        lo = np.asarray(lo_m, dtype=np.float64)
+        hi = np.asarray(hi_m, dtype=np.float64)
+        return cls((lo + hi) / 2, (hi - lo) / 2, frame)
 
     @classmethod
     def around(cls, points_m: ArrayLike, *, margin_m: float = 0.02, frame: str = "") -> CropBox:
@@ -241,6 +249,7 @@ def crop_object_cloud(
     table: TablePlane | None = None,
     T_out_box: RigidTransform | None = None,
     out_frame: str | None = None,
+    exclude: Sequence[CropBox] = (),
     config: CropConfig | None = None,
 ) -> ObjectCloud:
     """Extract the object's points from one depth image.
@@ -273,9 +282,11 @@ def crop_object_cloud(
         return empty("no valid depth inside the crop box's image region")
     P_box = T_box_camera.apply(dp.points)
     inside = box.contains(P_box)
+    for ex in exclude:
+        inside &= ~ex.contains(P_box)
     n_box = int(inside.sum())
     if n_box == 0:
-        return empty("no point in the crop box", n_roi=n_roi)
+        return empty("no point in the crop box" + (" outside the excluded boxes" if exclude else ""), n_roi=n_roi)
     keep = inside
     if table is not None:
         keep = inside & (table.signed_distance(dp.points) > cfg.table_margin_m)

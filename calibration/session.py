@@ -162,6 +162,7 @@ class SessionPreprocessor:
             table = table.transformed(self.tf.lookup(cam_frame, table.frame, stamp_ns), frame=cam_frame)
         return crop_object_cloud(
             img, intr, T_camera_box=T_cam_box, box=box, table=table, T_out_box=T_obj_box, out_frame=obj,
+            exclude=self.calibration.crop.exclude if self.calibration.crop is not None else (),
             config=self.crop_config,
         )  # fmt: skip
 

@@ -51,7 +51,8 @@ def full_file() -> CalibrationFile:
             n_orientations=8, condition_number=12.5, residual_force_N=0.01, residual_torque_Nm=0.001,
         ),
         crop=CropSection(CropBox(np.array([0.1, 0.0, 0.0]), np.array([0.12, 0.05, 0.05]), "gripper"),
-                         CropConfig(voxel_m=0.004, outlier_neighbors=12)),
+                         CropConfig(voxel_m=0.004, outlier_neighbors=12),
+                         (CropBox(np.array([0.0, 0.0, 0.02]), np.array([0.04, 0.03, 0.01]), "gripper"),)),
         object=ObjectSection("gripper", T.inverse(), name="spatula", fitness=0.97, inlier_rmse_m=0.0008),
     )  # fmt: skip
 
@@ -76,6 +77,9 @@ def test_round_trip(tmp_path: Path) -> None:
     assert g.camera.intrinsics.fy is None
     assert g.crop is not None
     assert g.crop.config.outlier_neighbors == 12
+    assert len(g.crop.exclude) == 1
+    assert g.crop.exclude[0].frame == "gripper"
+    np.testing.assert_array_equal(g.crop.exclude[0].half_extent_m, [0.04, 0.03, 0.01])
     text = path.read_text()
     assert "[ft]" in text
     assert "bias_force_N" in text
@@ -120,6 +124,11 @@ def test_round_trip(tmp_path: Path) -> None:
         (
             '[crop]\nframe = "g"\ncenter_m = [0, 0, 0]\nhalf_extent_m = [1, 1, 1]\nvoxel_m = "big"\n',
             r"crop\.voxel_m: expected a number, got 'big'",
+        ),
+        (
+            '[crop]\nframe = "g"\ncenter_m = [0, 0, 0]\nhalf_extent_m = [1, 1, 1]\n'
+            "[[crop.exclude]]\ncenter_m = [0, 0, 0]\n",
+            r"crop\.exclude\[0\]\.half_extent_m: missing \(expected a list of 3 numbers\)",
         ),
         ("[camera]\nfx = true\n", r"camera\.fx: expected a number, got True"),
         ('format = "something-else"\n', r"format: expected 'virdo-est-calibration'"),

@@ -39,6 +39,11 @@ def test_crop_points_is_idempotent_and_inside() -> None:
     outside = P[~box.contains(P)]
     assert len(once) + len(outside) == len(P)
     assert np.all(np.any(np.abs(outside - box.center_m) > box.half_extent_m, axis=1))
+    same = CropBox.from_bounds(box.center_m - box.half_extent_m, box.center_m + box.half_extent_m)
+    np.testing.assert_allclose(same.center_m, box.center_m)
+    np.testing.assert_allclose(same.half_extent_m, box.half_extent_m)
+    with pytest.raises(CalibrationError, match="half_extent_m"):
+        CropBox.from_bounds([0, 0, 0], [1, -1, 1])
 
 
 def test_object_cloud_keeps_every_object_point(make_scene: Callable) -> None:
@@ -143,6 +148,14 @@ def test_voxel_and_outlier_filter_thin_the_cloud(make_scene: Callable) -> None:
         out_frame="gripper",
     )  # fmt: skip
     assert moved.frame == "gripper"
+    # an excluded box (e.g. the gripper's fingers) removes exactly its points
+    ex = CropBox(np.array([0.05, 0.0, 0.0]), np.array([0.03, 0.1, 0.1]), frame="object")
+    cut = crop_object_cloud(
+        depth, scene.intrinsics, T_camera_box=scene.T_camera_object, box=box, config=RAW, exclude=[ex]
+    )
+    assert 0 < len(cut.points_m) < len(raw.points_m)
+    assert not np.any(ex.contains(cut.points_m))
+    assert len(cut.points_m) == int((~ex.contains(raw.points_m)).sum())
     np.testing.assert_allclose(np.sort(moved.points_m[:, 2]), np.sort(raw.points_m[:, 2]) + 0.1, atol=1e-12)
 
 
