@@ -1,0 +1,229 @@
+"""The Estimator: flagged frames never stop a run, the no-F/T policies, filter/smoother against known codes,
+and the README's notebook example.
+
+The model is small with random D/Ψ_d/force-module weights (scaled so that c matters) and an object module
+whose generated weights are fixed to a nearly round level-set function (≈ |y| − 0.5), so that frames made by
+:func:`virdo_est.sequences.model_sequence` from known codes are exact ground truth.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import virdo_est
+from virdo_est.errors import VirdoError
+from virdo_est.estimator import (
+    EstimateStatus,
+    Estimator,
+    EstimatorConfig,
+    EstimatorFrame,
+    ForceConfig,
+    SolverConfig,
+)
+from virdo_est.filter import FilterConfig, FilterStatus
+from virdo_est.infer import LMConfig, SolveResult, SolveStatus
+from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, ObjectInfo, VirdoModel, save_model
+from virdo_est.sequences import model_sequence
+
+K = 4
+U = np.array([0.5, -1.0, 2.0])
+H = 32
+
+
+def _round_targets(hidden: int, radius: float = 0.5) -> list[torch.Tensor]:
+    j = np.arange(hidden) + 0.5
+    z = 1 - 2 * j / hidden
+    phi = np.pi * (1 + 5**0.5) * j
+    dirs = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], axis=1)
+    eye = torch.eye(hidden)
+    return [
+        torch.as_tensor(dirs, dtype=torch.float32), torch.zeros(hidden), eye, torch.zeros(hidden), eye.clone(),
+        torch.zeros(hidden), torch.full((1, hidden), 4.0 / hidden), torch.tensor([-radius]),
+    ]
+
+
+def make_model(seed: int = 0) -> VirdoModel:
+    torch.manual_seed(seed)
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    obj = ObjectInfo("ball", np.array([0.2, 0.0, 0.0]), 0.1, np.asarray(sphere.vertices, np.float32),
+                     np.asarray(sphere.faces))
+    cfg = ModelConfig(
+        object_net=HypoNetConfig(hidden=H, hidden_layers=3), deform_net=HypoNetConfig(hidden=H, hidden_layers=3),
+        object_hyper=HyperNetConfig(hidden=8), deform_hyper=HyperNetConfig(hidden=16), profile_name="test",
+    )
+    m = VirdoModel(cfg, [obj])
+    with torch.no_grad():
+        for net, target in zip(m.object_hyper.nets, _round_targets(H), strict=True):
+            net[2].weight.zero_()  # θ_o = the last layer's bias: O is the round level-set function exactly
+            net[2].bias.copy_(target.reshape(-1))
+        for net in m.deform_hyper.nets:
+            net[2].weight.mul_(30.0)
+        m.set_force_statistics(np.random.default_rng(1).normal(0, 2.0, (50, 3)))
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def model() -> VirdoModel:
+    return make_model()
+
+
+def smooth_codes(T: int, rng: np.random.Generator, amp: float = 0.1) -> np.ndarray:
+    t = np.arange(T) / 30.0
+    ph = rng.uniform(0, 2 * np.pi, K)
+    return amp * np.sin(2 * np.pi * 0.4 * t[:, None] + ph[None, :])
+
+
+def test_flagged_frames_do_not_stop_the_run(model: VirdoModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(0)
+    codes = smooth_codes(10, rng)
+    seq = model_sequence(model, "ball", codes, np.tile(U, (10, 1)), n_points=200, noise_sigma=1e-3, rng=rng)
+    est = Estimator(model, object="ball")
+    frames: list[EstimatorFrame | tuple] = [EstimatorFrame(f.points_m, f.force_N, f.t_ns) for f in seq]
+    frames[3] = (np.zeros((0, 3)), U, seq[3].t_ns)  # empty cloud
+    frames[5] = (np.full((300, 3), np.nan), U, seq[5].t_ns)  # all-NaN cloud
+    real_solve = est._solver.solve
+    calls = {"n": 0}
+
+    def flaky(problem, init=None):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 6:  # frame 7 (frames 3 and 5 have no solve): the solver fails
+            return SolveResult(np.full(K, np.nan), np.full((K, K), np.nan), np.nan, np.nan, 3, SolveStatus.DIVERGED,
+                               message="forced")
+        if calls["n"] == 7:  # frame 8: the solver raises a numerical error
+            raise RuntimeError("forced numerical failure")
+        return real_solve(problem, init=init)
+
+    monkeypatch.setattr(est._solver, "solve", flaky)
+    out = est.run(frames)
+    assert len(out) == 10
+    statuses = [e.status for e in out]
+    assert statuses[3] is EstimateStatus.NO_POINTS
+    assert statuses[5] is EstimateStatus.NO_POINTS
+    assert statuses[7] is EstimateStatus.SOLVER_FAILED
+    assert statuses[8] is EstimateStatus.SOLVER_FAILED
+    assert "forced numerical failure" in out[8].reason
+    for i in (3, 5, 7, 8):
+        assert out[i].flagged
+        assert out[i].reason
+        assert out[i].filter_status is FilterStatus.SKIPPED
+        # the flagged frame still carries the filter's prediction and a full mesh
+        assert np.all(np.isfinite(out[i].latent))
+        assert out[i].vertices_m.shape == model.objects[0].mesh_vertices.shape
+    for i in (0, 1, 2, 4, 6, 9):
+        assert statuses[i] is EstimateStatus.OK
+        assert not out[i].flagged
+    # the prediction on a flagged frame is the previous posterior (random walk), the uncertainty grows
+    assert np.allclose(out[3].latent, out[2].latent)
+    assert np.trace(out[3].latent_cov) > np.trace(out[2].latent_cov)
+    # smoothing fills the flagged frames from their neighbours
+    sm = est.smooth()
+    assert all(s.smoothed for s in sm)
+    assert "smoothed" in sm[3].reason
+    assert np.linalg.norm(sm[3].latent - codes[3]) < np.linalg.norm(out[3].latent - codes[3]) + 0.02
+
+
+def test_first_frames_without_estimate_and_bad_calls(model: VirdoModel) -> None:
+    est = Estimator(model, object="ball")
+    e = est.step(np.zeros((0, 3)), U, 0)
+    assert e.status is EstimateStatus.NO_ESTIMATE
+    assert e.flagged
+    assert np.all(np.isnan(e.latent))
+    assert np.allclose(e.deflection_m, 0)  # the nominal shape
+    with pytest.raises(VirdoError, match=r"points must be \(N, 3\)"):
+        est.step(np.zeros((5, 2)), U, 1)
+    with pytest.raises(VirdoError, match="t_ns must be an int"):
+        est.step(np.zeros((5, 3)), U, 0.5)  # type: ignore[arg-type]
+    with pytest.raises(VirdoError, match="force_N must have 3"):
+        est.step(np.zeros((5, 3)), np.zeros(4), 2)
+    with pytest.raises(VirdoError, match="unknown object"):
+        Estimator(model, object="spoon")
+    with pytest.raises(VirdoError, match="expected an EstimatorFrame"):
+        est.run([(np.zeros((5, 3)),)])
+
+
+def test_filter_and_smoother_beat_raw_solves_on_known_codes(model: VirdoModel) -> None:
+    rng = np.random.default_rng(1)
+    T = 40
+    codes = smooth_codes(T, rng)
+    seq = model_sequence(model, "ball", codes, np.tile(U, (T, 1)), n_points=150, noise_sigma=4e-3, rng=rng)
+    cfg = EstimatorConfig(
+        solver=SolverConfig(lm=LMConfig(noise_sigma=4e-3, max_iterations=20)),
+        filter=FilterConfig(process_noise=0.3),
+    )
+    est = Estimator(model, object="ball", config=cfg)
+    out = est.run([(f.points_m, f.force_N, f.t_ns) for f in seq])
+    assert all(e.status is EstimateStatus.OK for e in out)
+    raw = np.array([e.measurement for e in out])
+    filt = np.array([e.latent for e in out])
+    smooth = np.array([e.latent for e in est.smooth()])
+    err = {name: np.sqrt(np.mean((v - codes) ** 2)) for name, v in [("raw", raw), ("filt", filt), ("rts", smooth)]}
+    assert err["filt"] < err["raw"]
+    assert err["rts"] < err["filt"]
+    # smoothed covariance never exceeds the filtered one; every covariance is symmetric positive definite
+    for e, s in zip(out, est.smooth(), strict=True):
+        for P in (e.latent_cov, s.latent_cov):
+            assert np.allclose(P, P.T)
+            assert np.linalg.eigvalsh(P).min() > 0
+        assert np.linalg.eigvalsh(e.latent_cov - s.latent_cov).min() > -1e-12
+    # shapes: deflections are deformed − nominal in metres, and the tip is the vertex farthest from the origin
+    e = out[-1]
+    nominal_m = model.objects[0].to_metres(model.objects[0].mesh_vertices)
+    assert np.allclose(e.vertices_m - nominal_m, e.deflection_m)
+    tip = int(np.argmax(np.linalg.norm(nominal_m, axis=1)))
+    assert np.allclose(e.tip_deflection_m, e.deflection_m[tip])
+    assert e.max_deflection_m == pytest.approx(np.linalg.norm(e.deflection_m, axis=1).max())
+    # the estimated mesh is close to the model's own deformed mesh for the true code (≪ the deflection itself)
+    truth = seq[-1].truth_vertices_m
+    assert np.abs(e.vertices_m - truth).max() < 0.25 * np.abs(truth - nominal_m).max() + 1e-4
+
+
+def test_no_force_policies_hold_or_estimate(model: VirdoModel) -> None:
+    rng = np.random.default_rng(2)
+    T = 8
+    codes = smooth_codes(T, rng)
+    seq = model_sequence(model, "ball", codes, np.tile(U, (T, 1)), n_points=200, noise_sigma=1e-3, rng=rng)
+    frames = [(f.points_m, f.force_N if i < 4 else None, f.t_ns) for i, f in enumerate(seq)]
+    frames[5] = (seq[5].points_m, np.array([np.nan, 0.0, 0.0]), seq[5].t_ns)  # a non-finite reading
+    frames[6] = (seq[6].points_m, np.array([500.0, 0.0, 0.0]), seq[6].t_ns)  # a saturated sensor
+    hold = Estimator(model, object="ball", config=EstimatorConfig(force=ForceConfig(saturation_N=100.0)))
+    out = hold.run(frames)
+    assert [e.force_source for e in out] == ["measured"] * 4 + ["held"] * 4
+    assert all(np.allclose(e.force_N, U) for e in out)
+    assert all(e.status is EstimateStatus.OK for e in out)
+    assert "held" in out[5].reason
+    est = Estimator(model, object="ball",
+                    config=EstimatorConfig(force=ForceConfig(missing="estimate", saturation_N=100.0)))
+    out2 = est.run(frames)
+    assert [e.force_source for e in out2] == ["measured"] * 4 + ["estimated"] * 4
+    for e in out2[4:]:
+        assert e.status is EstimateStatus.OK
+        assert np.all(np.isfinite(e.force_N))
+        assert not np.allclose(e.force_N, U)  # really estimated, not copied
+        assert np.linalg.norm(e.force_N - U) < 5.0  # and held near the last measurement by its prior
+        assert e.residual < 3 * out[4].residual + 1e-3
+
+
+def test_readme_example_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import virdo_est.estimator as mod
+    import virdo_est.model.io as io
+
+    if not io.default_model_path().is_file():  # before the trained default model ships: a tiny stand-in
+        path = save_model(make_model(), tmp_path / "default_model.safetensors")
+        monkeypatch.setattr(io, "default_model_path", lambda: path)
+    doc = mod.__doc__ or ""
+    block = doc.split("The notebook example (the README's; it runs as a test)::", 1)[1]
+    lines = [ln[4:] for ln in block.splitlines() if ln.startswith("    ") or not ln.strip()]
+    code = "\n".join(lines).strip()
+    assert len([ln for ln in code.splitlines() if ln.strip()]) <= 12
+    exec(compile(code, "README-example", "exec"), {})
+    printed = capsys.readouterr().out
+    assert re.match(r"(ok|gated|reset|shape_not_converged) tip deflection \d+\.\d mm", printed), printed
+    assert virdo_est.Estimator is Estimator

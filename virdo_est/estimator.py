@@ -1,0 +1,663 @@
+"""The Estimator: per-frame shape estimates of a deformable tool from partial clouds and the measured force.
+
+Each frame: the observed points (metres, object frame) are normalised, filtered to finite points inside the
+model's box and subsampled to a fixed size; the latent filter predicts c at the frame's time; the latent
+solver (robust Levenberg–Marquardt by default, the paper's Adam as an option) starts from that prediction;
+its estimate and Laplace covariance are fused by the filter (gated if the innovation is implausible); the
+shape is the model's nominal mesh mapped through ``deformed_positions`` at the filtered c (fixed topology),
+with per-vertex deflections in metres. Offline, :meth:`Estimator.smooth` runs the RTS smoother and
+recomputes every frame's shape from the smoothed codes.
+
+No F/T for a frame (``force_N`` None, non-finite, or above ``ForceConfig.saturation_N``): either hold the
+last measured force (``missing="hold"``, the default) or estimate u jointly with c (``missing="estimate"``,
+beyond the paper) under a Gaussian prior centred on the last measured force.
+
+A failure never stops a run: an empty or NaN cloud, a failed solve, a gated measurement or a shape that did
+not converge gives a *flagged* :class:`ShapeEstimate` (status and reason say why), carrying the filter's
+prediction where there is one.
+
+The notebook example (the README's; it runs as a test)::
+
+    import numpy as np
+    import virdo_est
+
+    model = virdo_est.load_model()                                   # the default model in the package
+    tool = model.objects[0]                                          # name, nominal mesh, normalisation
+    est = virdo_est.Estimator(model, object=tool.name)
+    cloud = tool.to_metres(tool.mesh_vertices)                       # stand-in: (N, 3) metres, object frame
+    for i in range(5):
+        shape = est.step(cloud, np.array([0.0, 0.0, -2.0]), t_ns=i * 33_333_333)  # force: newtons
+    print(shape.status.value, f"tip deflection {1e3 * np.linalg.norm(shape.tip_deflection_m):.1f} mm")
+    smoothed = est.smooth()                                          # offline: RTS-smoothed estimates
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from virdo_est.errors import ConfigError, VirdoError
+from virdo_est.filter import FilterConfig, FilterStatus, LatentFilter
+from virdo_est.infer import (
+    AdamConfig,
+    AdamSolver,
+    GaussNewtonSolver,
+    LatentPrior,
+    LevenbergMarquardtSolver,
+    LMConfig,
+    SolveResult,
+    SolveStatus,
+    VirdoLatentProblem,
+)
+from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
+
+__all__ = [
+    "EstimateStatus",
+    "Estimator",
+    "EstimatorConfig",
+    "EstimatorFrame",
+    "ForceConfig",
+    "PointsConfig",
+    "ShapeConfig",
+    "ShapeEstimate",
+    "SolverConfig",
+]
+
+
+class EstimatorError(VirdoError):
+    """Bad input to the Estimator (wrong array shape, unknown object, bad frame)."""
+
+
+# ----------------------------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class PointsConfig:
+    """How a frame's observed cloud becomes the solver's point set."""
+
+    max_points: int = 400
+    """Subsample the observed points to at most this many (fixed size: the solve cost is ~linear in it)."""
+    min_points: int = 20
+    """Fewer usable points than this → no solve (status ``no_points``)."""
+    box_margin: float = 1.3
+    """Drop points outside ``[-margin, margin]³`` in the normalised frame (stray crop points)."""
+    seed: int = 0
+    """Seed of the per-frame subsampling (frame i uses ``seed + i``: runs are reproducible)."""
+
+    def __post_init__(self) -> None:
+        if self.max_points < 1 or self.min_points < 1:
+            raise ConfigError(f"points config: max_points and min_points must be >= 1, got {self}")
+        if not self.box_margin > 0:
+            raise ConfigError(f"points config: box_margin must be > 0, got {self.box_margin}")
+
+
+@dataclass(frozen=True)
+class FreeSpaceConfig:
+    """Optional free-space samples on the camera rays (needs ``camera_origin_m`` in :meth:`Estimator.step`)."""
+
+    enabled: bool = False
+    """Add one-sided residuals ``weight · min(s, 0)`` at points in front of the observed surface."""
+    samples_per_point: int = 1
+    """Free-space samples per (subsampled) observed point."""
+    min_offset: float = 0.03
+    """Nearest sample in front of the surface, normalised units (along the ray towards the camera)."""
+    max_offset: float = 0.3
+    """Farthest sample in front of the surface, normalised units."""
+    weight: float = 1.0
+    """Weight of a free-space residual relative to a surface residual."""
+
+    def __post_init__(self) -> None:
+        if self.samples_per_point < 1 or not 0 < self.min_offset < self.max_offset or not self.weight > 0:
+            raise ConfigError(f"free-space config: need samples >= 1, 0 < min < max offset, weight > 0: {self}")
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """The latent solve of each frame."""
+
+    method: Literal["lm", "gauss_newton", "adam"] = "lm"
+    """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
+    lm: LMConfig = field(default_factory=LMConfig)
+    """Settings of the LM / Gauss–Newton solvers."""
+    adam: AdamConfig = field(default_factory=AdamConfig)
+    """Settings of the Adam baseline."""
+    warm_start: Literal["filter", "previous", "cold"] = "filter"
+    """Start each solve from the filter's prediction, the previous frame's estimate, or cold (the prior mean
+    for LM; N(0, init_std²) for Adam)."""
+    prior_mean: float = 0.0
+    """Mean of the weak Gaussian prior on every component of c."""
+    prior_std: float = 2.0
+    """Std of that prior (latent units); it keeps unobservable directions of c bounded."""
+    free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
+    """Free-space residuals along the camera rays."""
+
+    def __post_init__(self) -> None:
+        if self.method not in ("lm", "gauss_newton", "adam"):
+            raise ConfigError(f"solver config: method must be lm|gauss_newton|adam, got {self.method!r}")
+        if self.warm_start not in ("filter", "previous", "cold"):
+            raise ConfigError(f"solver config: warm_start must be filter|previous|cold, got {self.warm_start!r}")
+        if not (math.isfinite(self.prior_std) and self.prior_std > 0):
+            raise ConfigError(f"solver config: prior_std must be > 0, got {self.prior_std}")
+
+
+@dataclass(frozen=True)
+class ForceConfig:
+    """The no-F/T policy and the force prior of a joint estimate."""
+
+    missing: Literal["hold", "estimate"] = "hold"
+    """A frame without a usable force: ``hold`` the last measured one, or ``estimate`` u jointly with c."""
+    saturation_N: float = math.inf  # noqa: N815 (unit suffix)
+    """A force with a larger norm (N) counts as missing (a saturated sensor)."""
+    estimate_prior_std_N: float = 5.0  # noqa: N815 (unit suffix)
+    """Joint estimate: std (N) of the Gaussian prior on u around the last measured force (or the model's
+    mean training force before any measurement)."""
+
+    def __post_init__(self) -> None:
+        if self.missing not in ("hold", "estimate"):
+            raise ConfigError(f"force config: missing must be hold|estimate, got {self.missing!r}")
+        if not self.saturation_N > 0 or not self.estimate_prior_std_N > 0:
+            raise ConfigError(f"force config: saturation_N and estimate_prior_std_N must be > 0: {self}")
+
+
+@dataclass(frozen=True)
+class ShapeConfig:
+    """How the per-frame mesh and deflections are computed."""
+
+    tip_vertex: int | None = None
+    """Index of the nominal-mesh vertex reported as the tip; None: the vertex farthest from the object-frame
+    origin (the grasp point of the built-in tools, whose handle starts at x = 0)."""
+    tol: float = 1e-5
+    """Tolerance of ``deformed_positions`` (normalised units)."""
+    max_iter: int = 30
+    """Newton iterations of ``deformed_positions``."""
+    marching_cubes_resolution: int = 96
+    """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
+
+    def __post_init__(self) -> None:
+        if not self.tol > 0 or self.max_iter < 1 or self.marching_cubes_resolution < 8:
+            raise ConfigError(f"shape config: tol > 0, max_iter >= 1, marching_cubes_resolution >= 8: {self}")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Everything the Estimator does per frame, one nested dataclass per stage."""
+
+    points: PointsConfig = field(default_factory=PointsConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    force: ForceConfig = field(default_factory=ForceConfig)
+    shape: ShapeConfig = field(default_factory=ShapeConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready nested dict of the resolved config (saved next to outputs)."""
+        import dataclasses
+
+        def conv(v: Any) -> Any:
+            if isinstance(v, float) and not math.isfinite(v):
+                return str(v)
+            return v
+
+        def walk(d: Any) -> Any:
+            if isinstance(d, dict):
+                return {k: walk(v) for k, v in d.items()}
+            return conv(d)
+
+        return walk(dataclasses.asdict(self))
+
+
+# ----------------------------------------------------------------------------------------------- records
+
+
+class EstimateStatus(enum.Enum):
+    """The outcome of one frame."""
+
+    OK = "ok"
+    """Solved and fused (or solved, with the filter off)."""
+    NO_POINTS = "no_points"
+    """Too few usable points: the shape is the filter's prediction (or the last estimate)."""
+    SOLVER_FAILED = "solver_failed"
+    """The solve failed (non-finite, diverged): the shape is the prediction."""
+    GATED = "gated"
+    """The solve disagreed with the prediction beyond the gate: not fused, the shape is the prediction."""
+    RESET = "reset"
+    """The filter re-initialised on this frame's solve (track lost, or recovery after a divergence)."""
+    NO_ESTIMATE = "no_estimate"
+    """No estimate exists yet (the first frames failed): the shape is the nominal one."""
+    SHAPE_NOT_CONVERGED = "shape_not_converged"
+    """The latent is fine but ``deformed_positions`` did not converge on every vertex."""
+
+
+@dataclass(frozen=True)
+class ShapeEstimate:
+    """One frame's estimate (see ``docs/interfaces.md``).
+
+    Arrays: ``latent`` (k,) and ``latent_cov`` (k, k) float64 — the estimate of c used for the shape (the
+    filter's posterior, or the smoother's) and its covariance; ``force_N`` (3,) float64 newtons, object frame
+    (the fixture's reaction, as used); ``vertices_m`` (V, 3) float64 metres, object frame — the deformed mesh
+    (the model's nominal mesh mapped through ``deformed_positions``); ``faces`` (F, 3) int32;
+    ``deflection_m`` (V, 3) float64 metres, object frame (deformed − nominal); ``tip_deflection_m`` (3,);
+    ``max_deflection_m`` — the largest vertex deflection norm. ``residual`` — mean |s| over the frame's
+    points at ``latent`` (normalised SDF units; × scale_m for metres); ``iterations`` — solver iterations.
+    """
+
+    t_ns: int
+    status: EstimateStatus
+    flagged: bool
+    reason: str
+    latent: np.ndarray
+    latent_cov: np.ndarray
+    force_N: np.ndarray  # noqa: N815 (the interface's name)
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    deflection_m: np.ndarray
+    tip_deflection_m: np.ndarray
+    max_deflection_m: float
+    residual: float
+    iterations: int
+    measurement: np.ndarray | None = None
+    """The solver's own estimate of c this frame (k,), before the filter; None when there was no solve."""
+    measurement_cov: np.ndarray | None = None
+    """Its Laplace covariance (k, k)."""
+    solve_status: SolveStatus | None = None
+    filter_status: FilterStatus | None = None
+    force_source: Literal["measured", "held", "estimated", "none"] = "measured"
+    """Where ``force_N`` came from."""
+    num_points: int = 0
+    """Points used by the solve (after filtering and subsampling)."""
+    solve_time_s: float = 0.0
+    """Wall time of the latent solve alone."""
+    smoothed: bool = False
+    """True for the estimates :meth:`Estimator.smooth` returns."""
+    shape_converged: bool = True
+
+
+@dataclass(frozen=True)
+class EstimatorFrame:
+    """One input frame for :meth:`Estimator.run`: ``points_m`` (N, 3) metres, object frame; ``force_N`` (3,)
+    newtons, object frame, or None; ``t_ns`` int nanoseconds; optional camera origin (3,) metres, object
+    frame (for free-space samples)."""
+
+    points_m: np.ndarray
+    force_N: np.ndarray | None  # noqa: N815 (the interface's name)
+    t_ns: int
+    camera_origin_m: np.ndarray | None = None
+
+
+@dataclass
+class _FrameRecord:
+    t_ns: int
+    points: np.ndarray  # (n, 3) normalised, the solver's subsample
+    force: np.ndarray | None  # the force the frame's shape uses (N)
+    force_source: Literal["measured", "held", "estimated", "none"]
+    estimate: ShapeEstimate
+
+
+# ----------------------------------------------------------------------------------------------- estimator
+
+
+class Estimator:
+    """Warm-started latent inference + latent filter for one object of a :class:`VirdoModel`.
+
+    ``Estimator(model, object=NAME, config=EstimatorConfig())``; ``step(points_m, force_N, t_ns)`` →
+    :class:`ShapeEstimate`; ``run(frames)`` → list; ``smooth()`` → the RTS-smoothed list (offline).
+    """
+
+    def __init__(self, model: VirdoModel, *, object: str, config: EstimatorConfig | None = None) -> None:
+        if not isinstance(model, VirdoModel):
+            raise EstimatorError(f"Estimator needs a VirdoModel, got {type(model).__name__}")
+        self.model = model.eval()
+        self.config = config or EstimatorConfig()
+        try:
+            self.obj_idx = model.object_index(object)
+        except ConfigError as exc:
+            raise EstimatorError(str(exc)) from None
+        self.info: ObjectInfo = model.objects[self.obj_idx]
+        self.k = model.config.contact_dim
+        with torch.no_grad():
+            self.theta_o: HypoParams = model.object_params([self.obj_idx]).detach()
+        self.nominal = np.asarray(self.info.mesh_vertices, dtype=np.float32)
+        self.nominal_m = self.info.to_metres(self.nominal)
+        self.faces = np.asarray(self.info.mesh_faces, dtype=np.int32)
+        tip = self.config.shape.tip_vertex
+        if tip is None:
+            tip = int(np.argmax(np.linalg.norm(self.nominal_m, axis=1))) if len(self.nominal_m) else 0
+        elif not 0 <= tip < len(self.nominal_m):
+            raise EstimatorError(f"shape.tip_vertex {tip} is outside the {len(self.nominal_m)} mesh vertices")
+        self.tip_vertex = int(tip)
+        s = self.config.solver
+        self._prior_c = LatentPrior.isotropic(np.full(self.k, s.prior_mean), s.prior_std)
+        if s.method == "adam":
+            self._solver: AdamSolver | LevenbergMarquardtSolver = AdamSolver(s.adam)
+        elif s.method == "gauss_newton":
+            self._solver = GaussNewtonSolver(s.lm)
+        else:
+            self._solver = LevenbergMarquardtSolver(s.lm)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every frame (a new sequence)."""
+        self.filter = LatentFilter(self.k, self.config.filter) if self.config.filter.enabled else None
+        self._records: list[_FrameRecord] = []
+        self._last_c: np.ndarray | None = None
+        self._last_cov: np.ndarray | None = None
+        self._last_force: np.ndarray | None = None
+
+    # --------------------------------------------------------------------------------------- helpers
+    def _prepare_points(self, points_m: Any, index: int) -> np.ndarray:
+        try:
+            pts = np.asarray(points_m, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise EstimatorError(f"frame {index}: points must be an (N, 3) array of metres") from None
+        if pts.size == 0:
+            return np.zeros((0, 3), np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise EstimatorError(f"frame {index}: points must be (N, 3), got shape {pts.shape}")
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        x = self.info.to_normalised(pts)
+        x = x[np.all(np.abs(x) <= self.config.points.box_margin, axis=1)]
+        n = self.config.points.max_points
+        if len(x) > n:
+            rng = np.random.default_rng(self.config.points.seed + index)
+            x = x[rng.choice(len(x), size=n, replace=False)]
+        return np.ascontiguousarray(x, dtype=np.float32)
+
+    def _free_points(self, x: np.ndarray, camera_origin_m: Any, index: int) -> np.ndarray | None:
+        fs = self.config.solver.free_space
+        if not fs.enabled or camera_origin_m is None or len(x) == 0:
+            return None
+        o = np.asarray(camera_origin_m, dtype=np.float64).reshape(-1)
+        if o.shape != (3,) or not np.all(np.isfinite(o)):
+            raise EstimatorError(f"frame {index}: camera_origin_m must be 3 finite metres, got {camera_origin_m!r}")
+        on = self.info.to_normalised(o).astype(np.float64)
+        ray = on[None, :] - x  # towards the camera
+        dist = np.linalg.norm(ray, axis=1, keepdims=True)
+        ray = ray / np.maximum(dist, 1e-12)
+        rng = np.random.default_rng(self.config.points.seed + 7919 * (index + 1))
+        m = fs.samples_per_point
+        off = rng.uniform(fs.min_offset, fs.max_offset, (len(x), m, 1))
+        off = np.minimum(off, dist[:, None, :] * 0.9)
+        free = (x[:, None, :] + off * ray[:, None, :]).reshape(-1, 3)
+        free = free[np.all(np.abs(free) <= self.config.points.box_margin, axis=1)]
+        return free.astype(np.float32)
+
+    def _force(
+        self, force_N: Any, index: int
+    ) -> tuple[np.ndarray | None, Literal["measured", "held", "estimated", "none"]]:
+        u = None
+        if force_N is not None:
+            try:
+                u = np.asarray(force_N, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise EstimatorError(f"frame {index}: force_N must be 3 newtons or None") from None
+            if u.shape == (6,):
+                u = u[:3]  # a wrench (force, torque): the model takes the force
+            if u.shape != (3,):
+                raise EstimatorError(f"frame {index}: force_N must have 3 components, got shape {u.shape}")
+            if not np.all(np.isfinite(u)) or np.linalg.norm(u) > self.config.force.saturation_N:
+                u = None
+        if u is not None:
+            self._last_force = u
+            return u, "measured"
+        if self.config.force.missing == "estimate":
+            return None, "estimated"
+        if self._last_force is not None:
+            return self._last_force.copy(), "held"
+        return np.asarray(self.model.u_mean.detach().double().numpy()), "none"
+
+    def _init(self, t_ns: int) -> np.ndarray | None:
+        ws = self.config.solver.warm_start
+        if ws == "filter" and self.filter is not None:
+            pred = self.filter.predict(t_ns)
+            if pred is not None:
+                return pred[0]
+        if ws in ("filter", "previous") and self._last_c is not None:
+            return self._last_c.copy()
+        if isinstance(self._solver, AdamSolver):
+            return None
+        return self._prior_c.mean.copy()
+
+    def shape_from_latent(
+        self, c: np.ndarray, force_N: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Deformed mesh vertices (V, 3) metres and deflections (V, 3) metres (object frame) for a latent c (k,)
+        and force (3,) N; and whether ``deformed_positions`` converged on every vertex."""
+        if len(self.nominal) == 0:
+            empty = np.zeros((0, 3))
+            return empty, empty, True
+        with torch.no_grad():
+            ct = torch.as_tensor(np.asarray(c, dtype=np.float32)).reshape(1, self.k)
+            ut = torch.as_tensor(np.asarray(force_N, dtype=np.float32)).reshape(1, 3)
+            theta_d = self.model.deform_params_from_contact(ct, ut, [self.obj_idx])
+            x, report = self.model.deformed_positions(
+                torch.as_tensor(self.nominal)[None], theta_d,
+                tol=self.config.shape.tol, max_iter=self.config.shape.max_iter,
+            )
+        verts_m = self.info.to_metres(x[0].numpy())
+        return verts_m, verts_m - self.nominal_m, bool(report.converged)
+
+    def _residual(self, x: np.ndarray, c: np.ndarray, force: np.ndarray | None) -> float:
+        if len(x) == 0 or force is None or not np.all(np.isfinite(c)):
+            return float("nan")
+        prob = VirdoLatentProblem(self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force)
+        return float(np.abs(prob.evaluate(c)).mean())
+
+    def _make(
+        self, *, t_ns: int, status: EstimateStatus, reason: str, c: np.ndarray | None, cov: np.ndarray | None,
+        force: np.ndarray | None, force_source: Literal["measured", "held", "estimated", "none"],
+        residual: float, iterations: int, res: SolveResult | None, fstatus: FilterStatus | None,
+        num_points: int, solve_time_s: float, smoothed: bool = False,
+    ) -> ShapeEstimate:
+        k = self.k
+        u = force if force is not None else np.asarray(self.model.u_mean.detach().double().numpy())
+        if c is None or not np.all(np.isfinite(c)):
+            verts, defl, conv = self.nominal_m.copy(), np.zeros_like(self.nominal_m), True
+            latent = np.full(k, np.nan)
+            latent_cov = np.full((k, k), np.nan)
+        else:
+            verts, defl, conv = self.shape_from_latent(c, u)
+            latent = np.asarray(c, dtype=np.float64).copy()
+            latent_cov = np.asarray(cov, dtype=np.float64).copy() if cov is not None else np.full((k, k), np.nan)
+        if not conv and status is EstimateStatus.OK:
+            status = EstimateStatus.SHAPE_NOT_CONVERGED
+            reason = "deformed_positions did not converge on every vertex"
+        norms = np.linalg.norm(defl, axis=1) if len(defl) else np.zeros(1)
+        tip = defl[self.tip_vertex] if len(defl) else np.zeros(3)
+        return ShapeEstimate(
+            t_ns=int(t_ns), status=status, flagged=status is not EstimateStatus.OK, reason=reason,
+            latent=latent, latent_cov=latent_cov, force_N=np.asarray(u, dtype=np.float64).copy(),
+            vertices_m=verts, faces=self.faces, deflection_m=defl, tip_deflection_m=np.asarray(tip).copy(),
+            max_deflection_m=float(norms.max()), residual=float(residual), iterations=int(iterations),
+            measurement=None if res is None or not res.ok else res.c[:k].copy(),
+            measurement_cov=None if res is None or not res.ok else res.covariance[:k, :k].copy(),
+            solve_status=None if res is None else res.status, filter_status=fstatus, force_source=force_source,
+            num_points=int(num_points), solve_time_s=float(solve_time_s), smoothed=smoothed,
+            shape_converged=conv,
+        )
+
+    # --------------------------------------------------------------------------------------- step
+    def step(
+        self, points_m: Any, force_N: Any, t_ns: int, *, camera_origin_m: Any = None
+    ) -> ShapeEstimate:
+        """Estimate one frame.
+
+        points_m (N, 3) metres, object frame (NaN rows and points outside the model's box are dropped; N may
+        be 0); force_N (3,) newtons, object frame — the fixture's reaction u — or None (no F/T; a (6,) wrench
+        gives its force); t_ns int nanoseconds (sets the filter's time step); camera_origin_m (3,) metres,
+        object frame, for free-space samples (optional). Never raises for bad *data*; raises
+        :class:`EstimatorError` for a malformed call (wrong shapes, a non-integer time).
+        """
+        index = len(self._records)
+        if isinstance(t_ns, bool) or not isinstance(t_ns, int | np.integer):
+            raise EstimatorError(f"frame {index}: t_ns must be an int of nanoseconds, got {t_ns!r}")
+        t_ns = int(t_ns)
+        x = self._prepare_points(points_m, index)
+        free = self._free_points(x, camera_origin_m, index)
+        force, source = self._force(force_N, index)
+        k = self.k
+        res: SolveResult | None = None
+        prob: VirdoLatentProblem | None = None
+        solve_time = 0.0
+        reason = ""
+        if len(x) < self.config.points.min_points:
+            reason = f"{len(x)} usable points (< {self.config.points.min_points})"
+        else:
+            init = self._init(t_ns)
+            estimate_force = force is None
+            if estimate_force:
+                u0 = self._last_force if self._last_force is not None else self.model.u_mean.double().numpy()
+                std = self.config.force.estimate_prior_std_N
+                mean = np.r_[self._prior_c.mean, u0]
+                prec = np.zeros((k + 3, k + 3))
+                prec[:k, :k] = self._prior_c.precision
+                prec[k:, k:] = np.eye(3) / std**2
+                prior = LatentPrior(mean, prec)
+                init = None if init is None else np.r_[init, u0]
+            else:
+                prior = self._prior_c
+            try:
+                prob = VirdoLatentProblem(
+                    self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force,
+                    estimate_force=estimate_force, free_points=free,
+                    free_weight=self.config.solver.free_space.weight, prior=prior,
+                )
+                t0 = time.perf_counter()
+                res = self._solver.solve(prob, init=init)
+                solve_time = time.perf_counter() - t0
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
+                res = None
+                reason = f"solver error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            if res is not None and res.ok and estimate_force:
+                force = res.c[k:].copy()
+            if res is not None and not res.ok:
+                reason = f"solve {res.status.value}: {res.message}".rstrip(": ")
+        ok = res is not None and res.ok and bool(np.all(np.isfinite(res.covariance)))
+        if res is not None and res.ok and not ok:
+            reason = "solve gave no finite covariance"
+        z = res.c[:k] if ok and res is not None else None
+        R = res.covariance[:k, :k] if ok and res is not None else None
+        fstatus: FilterStatus | None = None
+        if self.filter is not None:
+            fstep = self.filter.step(z, R, t_ns)
+            fstatus = fstep.status if fstep is not None else FilterStatus.UNINITIALISED
+            if fstep is not None:
+                c_used, cov_used = fstep.x[:k].copy(), fstep.P[:k, :k].copy()
+            else:
+                c_used, cov_used = None, None
+        elif ok and z is not None and R is not None:
+            c_used, cov_used = z.copy(), R.copy()
+        else:
+            c_used, cov_used = self._last_c, self._last_cov
+        # status of the frame
+        if fstatus is FilterStatus.GATED:
+            status = EstimateStatus.GATED
+            reason = f"innovation NIS {fstep.nis:.1f} above the gate {self.filter.gate:.1f}"  # type: ignore[union-attr]
+        elif fstatus is FilterStatus.RESET:
+            status, reason = EstimateStatus.RESET, "filter re-initialised on this frame's solve"
+        elif ok:
+            status = EstimateStatus.OK
+        elif len(x) < self.config.points.min_points:
+            status = EstimateStatus.NO_POINTS
+        else:
+            status = EstimateStatus.SOLVER_FAILED
+        if c_used is None:
+            status = EstimateStatus.NO_ESTIMATE if status is not EstimateStatus.OK else status
+            reason = reason or "no estimate yet"
+        if status is EstimateStatus.OK and source in ("held", "none"):
+            reason = "no usable force: held the last one" if source == "held" else "no force yet: mean force"
+        if c_used is None or force is None or len(x) == 0:
+            residual = float("nan")
+        elif prob is not None and not prob.estimate_force:
+            residual = float(np.abs(prob.evaluate(c_used)[: prob.num_data]).mean())
+        else:
+            residual = self._residual(x, c_used, force)
+        est = self._make(
+            t_ns=t_ns, status=status, reason=reason, c=c_used, cov=cov_used, force=force, force_source=source,
+            residual=residual, iterations=res.iterations if res is not None else 0, res=res, fstatus=fstatus,
+            num_points=len(x), solve_time_s=solve_time,
+        )
+        if c_used is not None:
+            self._last_c, self._last_cov = np.asarray(c_used).copy(), None if cov_used is None else cov_used.copy()
+        self._records.append(_FrameRecord(t_ns, x, None if force is None else force.copy(), source, est))
+        return est
+
+    def run(self, frames: Iterable[EstimatorFrame | Sequence[Any]]) -> list[ShapeEstimate]:
+        """Step through ``frames`` (:class:`EstimatorFrame` or ``(points_m, force_N, t_ns)`` tuples)."""
+        out = []
+        for i, fr in enumerate(frames):
+            if isinstance(fr, EstimatorFrame):
+                out.append(self.step(fr.points_m, fr.force_N, fr.t_ns, camera_origin_m=fr.camera_origin_m))
+            else:
+                try:
+                    pts, u, t = fr
+                except (TypeError, ValueError):
+                    msg = f"frame {i}: expected an EstimatorFrame or (points_m, force_N, t_ns)"
+                    raise EstimatorError(msg) from None
+                out.append(self.step(pts, u, t))
+        return out
+
+    @property
+    def estimates(self) -> list[ShapeEstimate]:
+        """The forward estimates so far, one per ``step``."""
+        return [r.estimate for r in self._records]
+
+    def smooth(self) -> list[ShapeEstimate]:
+        """RTS-smooth the latent track (offline) and recompute every frame's shape from the smoothed codes.
+
+        Frames with no filter state (before the first usable measurement) keep their forward estimate. Without
+        the filter (``filter.enabled=False``) the forward estimates are returned unchanged.
+        """
+        if self.filter is None:
+            return self.estimates
+        xs, Ps = self.filter.smooth()
+        out = []
+        for i, rec in enumerate(self._records):
+            est = rec.estimate
+            if not np.all(np.isfinite(xs[i])):
+                out.append(est)
+                continue
+            c, cov = xs[i], Ps[i]
+            force = rec.force if rec.force is not None else est.force_N
+            residual = self._residual(rec.points, c, force)
+            status, reason = est.status, est.reason
+            if status in (EstimateStatus.NO_POINTS, EstimateStatus.SOLVER_FAILED, EstimateStatus.GATED):
+                reason = f"{reason} (smoothed from the neighbouring frames)"
+            new = self._make(
+                t_ns=rec.t_ns, status=status if status is not EstimateStatus.SHAPE_NOT_CONVERGED else
+                EstimateStatus.OK, reason=reason, c=c, cov=cov, force=force, force_source=rec.force_source,
+                residual=residual, iterations=est.iterations, res=None, fstatus=est.filter_status,
+                num_points=est.num_points, solve_time_s=est.solve_time_s, smoothed=True,
+            )
+            out.append(replace(new, measurement=est.measurement, measurement_cov=est.measurement_cov,
+                               solve_status=est.solve_status))
+        return out
+
+    def marching_cubes_mesh(
+        self, estimate: ShapeEstimate, *, resolution: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The zero level set of the deformed SDF at ``estimate.latent`` by marching cubes (on request; slow):
+        vertices (V', 3) float64 metres, object frame, and faces (F', 3) int32 (its own topology)."""
+        from virdo_est.meshing import GridConfig, evaluate_sdf_grid, marching_cubes
+
+        if not np.all(np.isfinite(estimate.latent)):
+            raise EstimatorError("marching_cubes_mesh: the estimate has no latent")
+        res = resolution or self.config.shape.marching_cubes_resolution
+        with torch.no_grad():
+            ct = torch.as_tensor(estimate.latent, dtype=torch.float32).reshape(1, self.k)
+            ut = torch.as_tensor(estimate.force_N, dtype=torch.float32).reshape(1, 3)
+            theta_d = self.model.deform_params_from_contact(ct, ut, [self.obj_idx])
+
+        def sdf(p: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                xt = torch.as_tensor(np.asarray(p, dtype=np.float32))[None]
+                return self.model.sdf_deformed(xt, self.theta_o, theta_d)[0].numpy()
+
+        grid = evaluate_sdf_grid(sdf, GridConfig(resolution=res))
+        mesh = marching_cubes(grid)
+        return self.info.to_metres(mesh.vertices), np.asarray(mesh.faces, dtype=np.int32)
