@@ -26,7 +26,6 @@ import json
 import math
 import os
 import struct
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -41,7 +40,7 @@ from torch import Tensor
 from virdo_est.errors import ConfigError, DatasetError, ModelFileError
 from virdo_est.model.config import ModelConfig, _build
 from virdo_est.model.hyper import HypoParams
-from virdo_est.model.io import save_model
+from virdo_est.model.io import atomic_write, save_model
 from virdo_est.model.losses import (
     LossWeights,
     chamfer_distance,
@@ -575,7 +574,7 @@ def save_checkpoint(
         "optimizer_groups": json.dumps(groups),
         "objects": json.dumps([{"name": o.name} for o in model.objects]),
     }
-    _atomic_write(path, st_save(tensors, metadata=meta))
+    atomic_write(path, st_save(tensors, metadata=meta))
 
 
 def load_checkpoint(path: Path) -> tuple[dict[str, str], dict[str, Tensor]]:
@@ -606,18 +605,6 @@ def _restore_optimizer(optimizer: torch.optim.Adam, meta: dict[str, str], tensor
         _, pid, key = name.split(".", 2)
         state.setdefault(int(pid), {})[key] = value.reshape(()) if key == "step" else value
     optimizer.load_state_dict({"state": state, "param_groups": groups})
-
-
-def _atomic_write(path: Path, blob: bytes | str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(blob.encode("utf-8") if isinstance(blob, str) else blob)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _config_differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
@@ -803,7 +790,7 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
         writer.writerow([r.stage, r.epoch, r.steps, f"{r.seconds:.4f}", f"{r.loss:.6g}",
                          *[f"{r.terms[t]:.6g}" if t in r.terms else "" for t in terms],
                          "" if math.isnan(r.val_cd) else f"{r.val_cd:.6g}"])
-    _atomic_write(csv_path, buf.getvalue())
+    atomic_write(csv_path, buf.getvalue())
     if png_path is None:
         return
     import matplotlib
@@ -834,7 +821,7 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
     png_buf = io.BytesIO()
     fig.savefig(png_buf, format="png", dpi=90)
     plt.close(fig)
-    _atomic_write(png_path, png_buf.getvalue())
+    atomic_write(png_path, png_buf.getvalue())
 
 
 def output_paths(model_path: str | os.PathLike[str]) -> dict[str, Path]:
@@ -947,7 +934,7 @@ def train_dataset(
     if not str(paths["model"]).endswith(".safetensors"):
         raise ConfigError(f"--out must end in .safetensors, got {paths['model']}")
     data = training_data_from_dataset(dataset)
-    _atomic_write(paths["config"], json.dumps(config.to_dict(), indent=2, sort_keys=True))
+    atomic_write(paths["config"], json.dumps(config.to_dict(), indent=2, sort_keys=True))
     history: list[EpochRecord] = []
 
     def log(record: EpochRecord) -> None:
@@ -969,3 +956,4 @@ def train_dataset(
     }
     save_model(result.model, paths["model"], metadata=summary)
     return TrainOutputs(result=result, paths=paths)
+

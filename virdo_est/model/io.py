@@ -81,13 +81,23 @@ def save_model(
         "storage_dtype": str(dtype).removeprefix("torch."),
     }
     blob = st_save(tensors, metadata=meta)
+    atomic_write(path, blob)
+    return path
+
+
+def atomic_write(path: str | os.PathLike[str], blob: bytes | str) -> Path:
+    """Write ``blob`` (str as UTF-8) to ``path`` atomically: a temp file in the same folder, fsync, then
+    ``os.replace``; the file gets the usual mode (0o666 minus the umask). Returns the path."""
+    path = Path(path)
+    data = blob.encode("utf-8") if isinstance(blob, str) else blob
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -262,3 +272,10 @@ def _json(path: Path, meta: dict[str, str], key: str) -> Any:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it), so atomically written files get normal modes."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

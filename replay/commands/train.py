@@ -1,0 +1,54 @@
+"""``virdo-est train DATASET --out MODEL.safetensors``: train a VIRDO model on a dataset (both stages).
+
+A thin skin over :func:`virdo_est.train.train_dataset`; next to the model it writes ``MODEL.losses.csv``,
+``MODEL.losses.png``, ``MODEL.config.json`` (the resolved training config) and the resumable checkpoint
+``MODEL.ckpt.safetensors``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+
+@click.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", "out", required=True, type=click.Path(path_type=Path),
+              help="Model file to write (.safetensors).")
+@click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
+              help="Network size and schedule: cpu (small, ≤ 60 min on 2 cores) or paper (the public sizes).")
+@click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
+@click.option("--resume", is_flag=True, help="Continue from MODEL.ckpt.safetensors.")
+@click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
+@click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def command(dataset: Path, out: Path, profile: str, epochs: int | None, resume: bool, quick: bool,
+            as_json: bool, no_progress: bool) -> None:
+    """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
+    from virdo_est.train import train_dataset
+
+    outputs = train_dataset(dataset, out, profile=profile, epochs=epochs, resume=resume, quick=quick,
+                            progress=not (no_progress or as_json))
+    res = outputs.result
+    summary = {
+        "model": str(outputs.paths["model"]),
+        "files": {k: str(v) for k, v in outputs.paths.items() if k != "model"},
+        "profile": profile,
+        "epochs_run": res.epochs_run,
+        "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
+        "best_val_cd": {k: (v if math.isfinite(v) else None) for k, v in res.best_val_cd.items()},
+        "stopped_early": res.stopped_early,
+    }
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    click.echo(f"wrote {summary['model']}")
+    for stage, n in res.epochs_run.items():
+        cd = res.best_val_cd.get(stage, math.nan)
+        cd_text = f"{cd:.3e}" if math.isfinite(cd) else "n/a"
+        click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation CD "
+                   f"{cd_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
+    click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")
