@@ -172,6 +172,10 @@ class SessionPreprocessor:
         if self.ft is None:
             raise CalibrationError("contact wrench: no F/T calibration ([ft] table) and no tare")
         sensor = (str(getattr(wrench, "frame_id", "")) or self.ft.frame).strip("/")
+        if self.ft.frame and sensor != self.ft.frame.strip("/"):
+            raise CalibrationError(
+                f"contact wrench: the wrench is in frame {sensor!r} but the F/T calibration is for {self.ft.frame!r}"
+            )
         R = None
         if self.ft.mass_kg > 0:
             g = (self.gravity_frame or self.ft.gravity_frame or self.tf.root_of(sensor)).strip("/")

@@ -155,6 +155,13 @@ def calibrate_hand_eye_source(
     return res
 
 
+@dataclass(frozen=True)
+class ObjectCalibration(PoseRefinement):
+    """:class:`PoseRefinement` plus ``n_frames``: the unloaded frames whose clouds were registered."""
+
+    n_frames: int = 0
+
+
 def calibrate_object_log(
     log: Path,
     out: Path,
@@ -167,7 +174,7 @@ def calibrate_object_log(
     max_force_N: float = 0.5,
     max_correspondence_m: float = 0.01,
     box_margin_m: float = 0.01,
-) -> PoseRefinement:
+) -> ObjectCalibration:
     """Refine the object's pose in the gripper frame by ICP of the first unloaded frames against the model's
     nominal mesh; write ``[object]`` (and a default ``[crop]`` when there is none) into ``out``."""
     import virdo_est
@@ -222,6 +229,7 @@ def calibrate_object_log(
     if not gathered:
         raise CalibrationError(f"{log}: no object points in the crop box of the first {used} frames")
     res = refine_object_pose(np.concatenate(gathered), guess, V_m, faces, max_correspondence_m=max_correspondence_m)
+    res = ObjectCalibration(**res.__dict__, n_frames=len(gathered))
     section = ObjectSection(parent, res.T_frame_object, name=object_name, fitness=res.fitness,
                             inlier_rmse_m=res.inlier_rmse_m)  # fmt: skip
     result = base.with_section(object=section)
@@ -336,5 +344,6 @@ def object_command(log: Path, *, model: str, object_name: str | None, calib: Pat
                                gripper_frame=gripper_frame, n_frames=n_frames, max_force_N=max_force_N)  # fmt: skip
     click.echo(
         f"wrote [object] to {out}: correction {res.correction_deg:.2f} deg / {res.correction_m * 1e3:.1f} mm, "
-        f"fitness {res.fitness:.2f}, inlier rms {res.inlier_rmse_m * 1e3:.2f} mm over {res.n_points} points"
+        f"fitness {res.fitness:.2f}, inlier rms {res.inlier_rmse_m * 1e3:.2f} mm over {res.n_points} points "
+        f"from {res.n_frames} unloaded frames"
     )

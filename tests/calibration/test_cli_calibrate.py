@@ -209,6 +209,7 @@ def test_calibrate_object_refines_the_pose_by_icp(tmp_path: Path, make_scene: An
     res = CliRunner().invoke(main, ["calibrate", "object", str(log), "--model", str(model_path), "--calib",
                                     str(start), "--out", str(out)])  # fmt: skip
     assert res.exit_code == 0, res.output
+    assert "from 3 unloaded frames" in res.output
     cal = CalibrationFile.load(out)
     assert cal.object is not None
     assert cal.object.parent == "gripper"

@@ -79,6 +79,8 @@ def test_session_object_cloud_and_reaction_force(make_scene: Callable) -> None:
     u = pre.reaction_force(Wrench(f, np.zeros(3)), stamp_ns=5)
     R_obj_ft = (T_gripper_object.inverse() @ T_gripper_ft).rotation_matrix
     np.testing.assert_allclose(u, -R_obj_ft @ (f - [0.5, 0.0, -1.0]), atol=1e-12)
+    with pytest.raises(CalibrationError, match="frame 'other_sensor' but the F/T calibration is for 'ft'"):
+        pre.contact_wrench(Wrench(f, np.zeros(3), frame_id="other_sensor"), stamp_ns=5)
 
 
 def test_session_without_a_box_or_ft_says_so() -> None:
