@@ -113,7 +113,7 @@ def _check(where: str, table: Any, schema: dict[str, tuple[str, bool]]) -> dict[
             raise CalibrationFileError(f"{where}.{key}: unknown key (expected one of: {', '.join(sorted(schema))})")
     out: dict[str, Any] = {}
     for key, (kind, required) in schema.items():
-        name = f"{where}.{key}"
+        name = f"{where}.{key}" if where else key
         if key not in table:
             if required:
                 raise CalibrationFileError(f"{name}: missing (expected {_FORMS[kind]})")
@@ -253,7 +253,7 @@ class CalibrationFile:
                 raise CalibrationFileError(
                     f"{key}: unknown key (expected tables {', '.join(_TABLES)} and keys format, version)"
                 )
-        top = _check("(top level)", {k: v for k, v in data.items() if k in _TOP}, _TOP)
+        top = _check("", {k: v for k, v in data.items() if k in _TOP}, _TOP)
         if top.get("format", FORMAT) != FORMAT:
             raise CalibrationFileError(f"format: expected {FORMAT!r}, got {top['format']!r}")
         if top.get("version", VERSION) != VERSION:
