@@ -22,6 +22,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -129,25 +130,28 @@ def orient_tets(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> tuple[ND
     return tets, np.abs(vol)
 
 
-def _mesh_current_model(gmsh: object, config: MeshConfig, what: str) -> TetMesh:
+def _mesh_with_retries(gmsh: object, setup: Callable[[], None], config: MeshConfig, what: str) -> TetMesh:
+    """Each try rebuilds the model with ``setup`` (a cleared discrete surface cannot be remeshed) and meshes."""
     last_q = 0.0
+    last_err = ""
     for factor in config.retry_factors:
         size = config.size_m * factor
-        gmsh.model.mesh.clear()  # type: ignore[attr-defined]
+        gmsh.clear()  # type: ignore[attr-defined]
+        gmsh.model.add(what)  # type: ignore[attr-defined]
+        setup()
         _apply_options(gmsh, size, config)
         try:
             gmsh.model.mesh.generate(3)  # type: ignore[attr-defined]
-        except Exception as exc:  # gmsh raises a bare Exception with its last error
-            last_q = 0.0
-            last_err = str(exc)
-            if factor == config.retry_factors[-1]:
-                raise DatasetError(f"gmsh failed to mesh {what}: {last_err}") from None
+            nodes, tets, q = _extract(gmsh)
+        except (Exception, DatasetError) as exc:  # gmsh raises a bare Exception with its last error
+            last_q, last_err = 0.0, str(exc)
             continue
-        nodes, tets, q = _extract(gmsh)
         last_q = q
         tets, vol = orient_tets(nodes, tets)
         if q >= config.min_quality and float(vol.min()) > 0.0:
             return TetMesh(nodes=nodes, tets=tets, size_m=size, min_quality=q)
+    if last_err:
+        raise DatasetError(f"gmsh failed to mesh {what}: {last_err}")
     raise DatasetError(
         f"could not mesh {what} with minSICN >= {config.min_quality} (best last try {last_q:.3g}); "
         "try another mesh size"
@@ -158,15 +162,16 @@ def mesh_geometry(builder: Builder, config: MeshConfig | None = None, *, name: s
     """Run ``builder`` in a fresh gmsh model (OCC kernel) and return its quality-checked tet mesh."""
     config = config or MeshConfig()
     with gmsh_session() as gmsh:
-        gmsh.model.add(name)  # type: ignore[attr-defined]
-        builder()
-        occ = gmsh.model.occ  # type: ignore[attr-defined]
-        occ.removeAllDuplicates()
-        occ.synchronize()
-        vols = gmsh.model.getEntities(3)  # type: ignore[attr-defined]
-        if not vols:
-            raise DatasetError(f"the builder of {name} made no volume")
-        return _mesh_current_model(gmsh, config, name)
+
+        def setup() -> None:
+            builder()
+            occ = gmsh.model.occ  # type: ignore[attr-defined]
+            occ.removeAllDuplicates()
+            occ.synchronize()
+            if not gmsh.model.getEntities(3):  # type: ignore[attr-defined]
+                raise DatasetError(f"the builder of {name} made no volume")
+
+        return _mesh_with_retries(gmsh, setup, config, name)
 
 
 def mesh_surface_file(
@@ -179,7 +184,7 @@ def mesh_surface_file(
     """Tet-mesh the inside of a closed, consistently wound triangle surface.
 
     ``vertices`` (V, 3) metres, ``faces`` (F, 3) int. The surface is re-parametrised by gmsh
-    (``classifySurfaces`` + ``createGeometry``) and remeshed at ``config.size_m``.
+    (``classifySurfaces`` with a 40° feature angle + ``createGeometry``) and remeshed at ``config.size_m``.
     """
     import trimesh
 
@@ -188,16 +193,18 @@ def mesh_surface_file(
         stl = os.path.join(tmp, "surface.stl")
         trimesh.Trimesh(vertices=vertices, faces=faces, process=False).export(stl)
         with gmsh_session() as gmsh:
-            g = gmsh
-            g.model.add(name)  # type: ignore[attr-defined]
-            g.merge(stl)  # type: ignore[attr-defined]
-            g.model.mesh.classifySurfaces(np.deg2rad(40.0), True, True, np.pi)  # type: ignore[attr-defined]
-            g.model.mesh.createGeometry()  # type: ignore[attr-defined]
-            surfaces = [t for _, t in g.model.getEntities(2)]  # type: ignore[attr-defined]
-            loop = g.model.geo.addSurfaceLoop(surfaces)  # type: ignore[attr-defined]
-            g.model.geo.addVolume([loop])  # type: ignore[attr-defined]
-            g.model.geo.synchronize()  # type: ignore[attr-defined]
-            return _mesh_current_model(g, config, name)
+
+            def setup() -> None:
+                g: Any = gmsh
+                g.merge(stl)
+                g.model.mesh.classifySurfaces(np.deg2rad(40.0), True, True, np.pi)
+                g.model.mesh.createGeometry()
+                surfaces = [t for _, t in g.model.getEntities(2)]
+                loop = g.model.geo.addSurfaceLoop(surfaces)
+                g.model.geo.addVolume([loop])
+                g.model.geo.synchronize()
+
+            return _mesh_with_retries(gmsh, setup, config, name)
 
 
 def boundary_faces(tets: NDArray[np.int64]) -> NDArray[np.int64]:

@@ -1,0 +1,155 @@
+"""A user's mesh + TOML spec: a dataset built from it, and every bad-input path with a clear error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from virdo_est.dataset.build import BuildConfig, make_dataset
+from virdo_est.dataset.sdf import SdfConfig
+from virdo_est.dataset.spec import load_spec, load_surface_mesh, user_tool
+from virdo_est.errors import DatasetError
+
+L, W, T = 0.15, 0.02, 0.004  # a strip, metres, x from 0 to L
+E = 2.0e9
+
+SPEC = """
+name = "strip"
+[material]
+E = 2.0e9
+nu = 0.0
+density = 1000.0
+[fixture]
+box = [-0.001, -0.1, -0.1, 0.02, 0.1, 0.1]
+[[load]]
+box = [0.1495, -0.1, -0.1, 0.2, 0.1, 0.1]
+force = [0.0, 0.0, 1.5]
+[[load]]
+box = [0.1495, -0.1, -0.1, 0.2, 0.1, 0.1]
+force = [0.0, 0.0, -3.0]
+split = "test"
+[[load]]
+box = [0.09, -0.1, 0.0, 0.1, 0.1, 0.1]
+force = [0.2, 0.0, -1.0]
+[mesh]
+size = 0.006
+"""
+
+
+def _strip_stl(path: Path) -> Path:
+    box = trimesh.creation.box(extents=(L, W, T))
+    box.apply_translation((L / 2, 0.0, 0.0))
+    box.export(path)
+    return path
+
+
+@pytest.fixture
+def user_files(tmp_path: Path) -> tuple[Path, Path]:
+    spec = tmp_path / "strip.toml"
+    spec.write_text(SPEC)
+    return _strip_stl(tmp_path / "strip.stl"), spec
+
+
+def test_user_mesh_dataset_matches_the_spec_and_beam_theory(tmp_path: Path, user_files: tuple[Path, Path]) -> None:
+    mesh, spec = user_files
+    ds = make_dataset(
+        tmp_path / "out",
+        BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec), sdf=SdfConfig(n_points=2000)),
+    )
+    assert [o.name for o in ds.objects] == ["strip"]
+    assert [b.split for b in ds.bcs] == ["train", "test", "train"]
+    assert ds.objects[0].material.E_Pa == E
+    forces = [[0.0, 0.0, 1.5], [0.0, 0.0, -3.0], [0.2, 0.0, -1.0]]
+    for b, f in zip(ds.bcs, forces, strict=True):
+        np.testing.assert_allclose(b.load_N, f, atol=1e-12)
+        assert np.linalg.norm(b.reaction_N + b.load_N) <= 1e-6 * np.linalg.norm(f)
+    # tip load 1.5 N on a strip clamped over x in [0, 0.02]: Euler–Bernoulli over the free length
+    arr = ds.bcs[0].arrays()
+    obj = ds.objects[0]
+    nom = obj.nominal()["surface_nodes"].astype(np.float64) * obj.scale_m + obj.center_m
+    dz = (arr["surface_nodes"].astype(np.float64) * obj.scale_m + obj.center_m - nom)[:, 2]
+    tip = nom[:, 0] > L - 1e-6
+    free = L - 0.02
+    expected = 1.5 * free**3 / (3 * E * W * T**3 / 12)
+    assert dz[tip].mean() == pytest.approx(expected, rel=0.03)
+    # the second load is -2x the first: linear
+    arr2 = ds.bcs[1].arrays()
+    dz2 = (arr2["surface_nodes"].astype(np.float64) * obj.scale_m + obj.center_m - nom)[:, 2]
+    np.testing.assert_allclose(dz2, -2 * dz, atol=2e-7)
+
+
+def test_one_missing_triangle_is_repaired(tmp_path: Path) -> None:
+    box = trimesh.creation.box(extents=(L, W, T))
+    holed = trimesh.Trimesh(box.vertices, box.faces[1:], process=False)
+    holed.export(tmp_path / "holed.stl")
+    v, f = load_surface_mesh(tmp_path / "holed.stl")
+    repaired = trimesh.Trimesh(v, f, process=False)
+    assert repaired.is_watertight
+    assert repaired.volume == pytest.approx(L * W * T, rel=1e-9)
+
+
+def test_non_watertight_mesh_is_refused(tmp_path: Path) -> None:
+    cyl = trimesh.creation.cylinder(radius=0.01, height=0.1, sections=24)
+    normals = cyl.face_normals
+    open_tube = trimesh.Trimesh(cyl.vertices, cyl.faces[np.abs(normals[:, 2]) < 0.5], process=False)
+    open_tube.export(tmp_path / "tube.stl")
+    with pytest.raises(DatasetError, match=r"tube\.stl is not watertight \(48 open edge"):
+        load_surface_mesh(tmp_path / "tube.stl")
+    (tmp_path / "junk.stl").write_text("this is not a mesh")
+    with pytest.raises(DatasetError, match=r"junk\.stl"):
+        load_surface_mesh(tmp_path / "junk.stl")
+
+
+def test_fixture_that_clamps_no_node_is_refused(tmp_path: Path, user_files: tuple[Path, Path]) -> None:
+    mesh, spec = user_files
+    spec.write_text(SPEC.replace("box = [-0.001, -0.1, -0.1, 0.02, 0.1, 0.1]", "box = [0.5, 0.5, 0.5, 0.6, 0.6, 0.6]"))
+    with pytest.raises(DatasetError, match=r"\[fixture\]\.box .* clamps no node"):
+        user_tool(mesh, load_spec(spec))
+
+
+def test_load_patch_that_touches_no_surface_node_is_refused(tmp_path: Path, user_files: tuple[Path, Path]) -> None:
+    mesh, spec = user_files
+    spec.write_text(
+        SPEC.replace("box = [0.09, -0.1, 0.0, 0.1, 0.1, 0.1]", "box = [0.09, -0.005, 0.001, 0.1, 0.005, 0.0015]")
+    )
+    with pytest.raises(DatasetError, match=r"\[\[load\]\] #2 box .* touches no surface node"):
+        user_tool(mesh, load_spec(spec))
+    # the same error from a full build, before any file is written
+    with pytest.raises(DatasetError, match=r"\[\[load\]\] #2"):
+        make_dataset(tmp_path / "out", BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec)))
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("nu = 0.0", "nu = 0.6"), r"nu must be in \[0, 0\.5\)"),
+        (("density = 1000.0", "densty = 1000.0"), r"unknown key\(s\) densty in \[material\]"),
+        (("force = [0.0, 0.0, 1.5]", "force = [0.0, 1.5]"), r"\[\[load\]\] #0\.force must be 3 finite numbers"),
+        (("[mesh]\nsize = 0.006", "[mesh]\nsize = -1.0"), r"\[mesh\]\.size must be positive"),
+        (('split = "test"', 'split = "val"'), r"\[\[load\]\] #1\.split must be 'train' or 'test'"),
+        (("[fixture]\nbox = [-0.001, -0.1, -0.1, 0.02, 0.1, 0.1]", "[fixture]\nbox = [1, 2, 3]"), r"6 numbers"),
+        (("[material]", "[materal]"), r"unknown key\(s\) materal"),
+    ],
+)
+def test_bad_spec_values_name_the_key(tmp_path: Path, edit: tuple[str, str], message: str) -> None:
+    path = tmp_path / "bad.toml"
+    assert edit[0] in SPEC
+    path.write_text(SPEC.replace(edit[0], edit[1]))
+    with pytest.raises(DatasetError, match=message):
+        load_spec(path)
+
+
+def test_spec_file_errors(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="does not exist"):
+        load_spec(tmp_path / "none.toml")
+    (tmp_path / "broken.toml").write_text("[material\nE = 1")
+    with pytest.raises(DatasetError, match=r"cannot read spec file .*broken\.toml"):
+        load_spec(tmp_path / "broken.toml")
+    (tmp_path / "noload.toml").write_text(SPEC.split("[[load]]", maxsplit=1)[0])
+    with pytest.raises(DatasetError, match=r"lacks the \[load\]"):
+        load_spec(tmp_path / "noload.toml")
+    with pytest.raises(DatasetError, match="needs both"):
+        make_dataset(tmp_path / "o", BuildConfig(objects=(), spec_file=str(tmp_path / "noload.toml")))
