@@ -6,11 +6,13 @@ per 1k points; forward+backward with the normal (double-backward) term as in tra
 cost (θ_o, θ_d generation) per scene. Medians of repeated runs; the machine is printed first.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/model.py [--threads 2] [--repeat 15] [--points 1000]
+        [--sweep] [--train]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import statistics
@@ -22,6 +24,7 @@ import torch
 
 from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, ObjectInfo, VirdoModel
 from virdo_est.model.losses import spatial_gradient
+from virdo_est.train import Scene, TrainConfig, _make_batch, deform_loss, nominal_loss
 
 
 def machine() -> str:
@@ -34,8 +37,10 @@ def machine() -> str:
                     break
     except OSError:
         pass
-    return (f"{cpu}; {os.cpu_count()} cores visible; torch {torch.__version__}, {torch.get_num_threads()} "
-            f"threads; python {platform.python_version()}")
+    return (
+        f"{cpu}; {os.cpu_count()} cores visible; torch {torch.__version__}, {torch.get_num_threads()} "
+        f"threads; python {platform.python_version()}"
+    )
 
 
 def timed(fn: Callable[[], object], repeat: int) -> float:
@@ -94,8 +99,63 @@ def bench(name: str, cfg: ModelConfig, *, points: int, repeat: int) -> None:
     t_fb = timed(fwd_bwd, max(3, repeat // 3)) * per_k
     t_gn = timed(gn_step, repeat)
     t_h = timed(hyper, repeat)
-    print(f"{name:>14s}  params {n_params:>11,d}  fwd {1e3 * t_f:7.2f} ms/1k  fwd+bwd(+normals, +hyper) "
-          f"{1e3 * t_fb:8.2f} ms/1k  GN step ({points} pts, exact J) {1e3 * t_gn:7.2f} ms  hyper {1e3 * t_h:6.2f} ms")
+    print(
+        f"{name:>14s}  params {n_params:>11,d}  fwd {1e3 * t_f:7.2f} ms/1k  fwd+bwd(+normals, +hyper) "
+        f"{1e3 * t_fb:8.2f} ms/1k  GN step ({points} pts, exact J) {1e3 * t_gn:7.2f} ms  hyper {1e3 * t_h:6.2f} ms"
+    )
+
+
+def _sphere_scene(rng: np.random.Generator, obj: int, *, deformed: bool, n: int = 6000) -> Scene:
+    surf = rng.normal(size=(n // 3, 3))
+    surf = 0.6 * surf / np.linalg.norm(surf, axis=1, keepdims=True)
+    off = rng.uniform(-1, 1, size=(n - len(surf), 3))
+    pts = np.concatenate([surf, off]).astype(np.float32)
+    sdf = (np.linalg.norm(pts, axis=1) - 0.6).astype(np.float32)
+    on = np.zeros(n, bool)
+    on[: len(surf)] = True
+    sdf[on] = 0.0
+    normals = np.where(on[:, None], pts / np.linalg.norm(pts, axis=1, keepdims=True), 0).astype(np.float32)
+    return Scene(object_index=obj, query_points=pts, query_sdf=sdf, query_on_surface=on, query_normals=normals,
+                 surface_nodes=surf.astype(np.float32), contact_points=surf[:8] if deformed else None,
+                 reaction_N=rng.normal(size=3) if deformed else None)
+
+
+def bench_training(profile: str, *, repeat: int) -> None:
+    """Time one optimiser step of each stage of the shipped schedule and extrapolate the training time
+    for 6 objects × 20 train BCs (validation excluded)."""
+    cfg = TrainConfig.for_profile(profile)
+    rng = np.random.default_rng(0)
+    objs = [ObjectInfo(f"o{i}", np.zeros(3), 1.0, np.zeros((3, 3)), np.array([[0, 1, 2]])) for i in range(6)]
+    nominal = [_sphere_scene(rng, i, deformed=False) for i in range(6)]
+    deformed = [_sphere_scene(rng, i % 6, deformed=True) for i in range(cfg.deform.scenes_per_step)]
+    torch.manual_seed(0)
+    model = VirdoModel(cfg.model, objs)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    nodes = [s.surface_nodes for s in nominal]
+
+    def step(stage: str) -> None:
+        st = cfg.stage(stage)
+        if stage == "nominal":
+            batch = _make_batch(nominal[: st.scenes_per_step], st.points_per_scene, rng)
+            terms = nominal_loss(model, batch, st.losses)
+        else:
+            batch = _make_batch(deformed, st.points_per_scene, rng)
+            terms = deform_loss(model, batch, st.losses, nominal_nodes=nodes, rng=rng, object_trainable=False)
+        loss = torch.stack(list(terms.values())).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    t_nom = timed(lambda: step("nominal"), max(3, repeat // 3))
+    t_def = timed(lambda: step("deform"), max(3, repeat // 3))
+    n_nom_steps = cfg.nominal.epochs * -(-6 // cfg.nominal.scenes_per_step)
+    n_def_steps = cfg.deform.epochs * -(-120 // cfg.deform.scenes_per_step)
+    est = min(n_nom_steps * t_nom, cfg.nominal.time_budget_s or math.inf) + min(
+        n_def_steps * t_def, cfg.deform.time_budget_s or math.inf)
+    print(f"{profile:>14s}  train step: nominal {cfg.nominal.scenes_per_step}×{cfg.nominal.points_per_scene} pts "
+          f"{1e3 * t_nom:7.1f} ms, deform {cfg.deform.scenes_per_step}×{cfg.deform.points_per_scene} pts "
+          f"{1e3 * t_def:7.1f} ms; schedule ({cfg.nominal.epochs} + {cfg.deform.epochs} epochs, 6 objects × 20 BCs, "
+          f"budget-capped) ≈ {est / 60:.1f} min")
 
 
 def main() -> None:
@@ -104,6 +164,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=15)
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--sweep", action="store_true", help="also try other cpu widths (hypo H, hyper hidden)")
+    ap.add_argument("--train", action="store_true", help="also time training steps of the shipped schedules")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(machine())
@@ -112,10 +173,14 @@ def main() -> None:
     if args.sweep:
         for H, hh in ((64, 64), (96, 64), (128, 64), (128, 128)):
             cfg = ModelConfig(
-                object_net=HypoNetConfig(hidden=H), deform_net=HypoNetConfig(hidden=H),
-                object_hyper=HyperNetConfig(hidden=hh), deform_hyper=HyperNetConfig(hidden=hh),
+                object_net=HypoNetConfig(hidden=H),
+                deform_net=HypoNetConfig(hidden=H),
+                object_hyper=HyperNetConfig(hidden=hh),
+                deform_hyper=HyperNetConfig(hidden=hh),
             )
             bench(f"H{H}/hyper{hh}", cfg, points=args.points, repeat=args.repeat)
+    if args.train:
+        bench_training("cpu", repeat=args.repeat)
 
 
 if __name__ == "__main__":

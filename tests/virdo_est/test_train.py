@@ -301,3 +301,26 @@ def test_saved_trained_model_loads(data: TrainingData, tmp_path: Path) -> None:
     m = load_model(path)
     assert m.object_names == ["sphere", "box"]
     assert torch.equal(m.u_mean, res.model.u_mean)
+
+
+@pytest.mark.parametrize("unfreeze", [False, True])
+def test_stage2_freezes_object_module_unless_asked(data: TrainingData, unfreeze: bool) -> None:
+    snapshots: dict[str, dict[str, torch.Tensor]] = {}
+    real_validate = train_mod.validate
+
+    def spy(model: VirdoModel, stage: str, *args: object) -> float:
+        snapshots[stage] = {k: v.clone() for k, v in model.state_dict().items()}
+        return 1.0 if stage == "nominal" else real_validate(model, stage, *args)  # type: ignore[arg-type]
+
+    cfg = dataclasses.replace(_tiny(2), unfreeze_object=unfreeze, object_lr=1e-2)
+    cfg = dataclasses.replace(cfg, nominal=dataclasses.replace(cfg.nominal, val_every=2))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train_mod, "validate", spy)
+        res = train(_small_data(data), config=cfg, progress=False)
+    after = res.model.state_dict()
+    end_of_stage1 = snapshots["nominal"]
+    obj_keys = [k for k in after if k.startswith(("object_hyper.", "object_codes."))]
+    force_keys = [k for k in after if k.startswith(("force.", "deform_hyper."))]
+    changed_obj = any(not torch.equal(after[k], end_of_stage1[k]) for k in obj_keys)
+    assert changed_obj == unfreeze
+    assert any(not torch.equal(after[k], end_of_stage1[k]) for k in force_keys)
