@@ -127,6 +127,18 @@ LogFormat = Literal["mcap", "ros1", "ros2"]
 FORMATS: tuple[str, ...] = ("mcap", "ros1", "ros2")
 GRAVITY = 9.80665
 
+_CAL_POSES: tuple[tuple[float, float], ...] = (
+    (90.0, 0.0),
+    (-90.0, 0.0),
+    (180.0, 0.0),
+    (0.0, 35.0),
+    (0.0, -35.0),
+    (90.0, 35.0),
+    (-90.0, -35.0),
+    (45.0, 20.0),
+)
+"""F/T calibration orientations: (roll about the sensor z = tool axis, then pitch about sensor y), degrees."""
+
 __all__ = [
     "FORMATS",
     "CameraConfig",
@@ -226,6 +238,13 @@ class RigConfig:
     """Distance sensor origin → tool origin (handle end) along the sensor z axis."""
     tf_rate_hz: float = 50.0
     """Rate of the dynamic ``base → flange`` transform on ``/tf``, Hz."""
+    ft_calibration_poses: int = 0
+    """Wrist orientations visited (unloaded, held still) before the first depth frame, for F/T bias + payload
+    calibration (0 = none, at most 8; with the home pose that makes up to 9 static orientations)."""
+    ft_calibration_hold_s: float = 1.0
+    """How long each calibration orientation is held, seconds."""
+    ft_calibration_move_s: float = 0.5
+    """Time to move between calibration orientations, seconds."""
     gripper: bool = True
     """Render the gripper (palm and two fingers clamping the handle)."""
     table: bool = True
@@ -364,6 +383,13 @@ class SessionConfig:
             raise ConfigError(
                 f"camera size and focal length must be positive, got {cam.width}x{cam.height}, f={cam.focal_px}"
             )
+        rig = self.rig
+        if not (isinstance(rig.ft_calibration_poses, int) and 0 <= rig.ft_calibration_poses <= len(_CAL_POSES)):
+            raise ConfigError(
+                f"rig.ft_calibration_poses must be an integer in 0..{len(_CAL_POSES)}, got {rig.ft_calibration_poses!r}"
+            )
+        if not (rig.ft_calibration_hold_s > 0 and rig.ft_calibration_move_s > 0):
+            raise ConfigError("rig.ft_calibration_hold_s and rig.ft_calibration_move_s must be positive")
         if not 0.0 <= self.robustness.drop_depth_fraction < 1.0:
             raise ConfigError(
                 f"robustness.drop_depth_fraction must be in [0, 1), got {self.robustness.drop_depth_fraction}"
@@ -665,6 +691,65 @@ class _Load:
         if k >= K - 1 or a <= 0.0:
             return [(k, 1.0)]
         return [(k, 1.0 - a), (k + 1, a)]
+
+
+@dataclass(frozen=True)
+class _CalibrationSchedule:
+    """Unloaded wrist orientations before the first depth frame (rotations of the sensor about its origin)."""
+
+    t_first_ns: int
+    """First F/T and TF time (the start of the prelude; = the first depth frame without one)."""
+    rotations: F64
+    """(P, 3, 3) ``R_sensorhome_sensor`` of each held orientation."""
+    holds_ns: npt.NDArray[np.int64]
+    """(P, 2) [start, end) of each hold, log clock."""
+    knots_ns: npt.NDArray[np.int64]
+    """(2P + 2,) times at which the motion starts/stops: move to 1, hold 1, ..., move home, rest."""
+
+    @classmethod
+    def make(cls, rig: RigConfig, start_ns: int) -> _CalibrationSchedule:
+        P = rig.ft_calibration_poses
+        if P == 0:
+            return cls(start_ns, np.zeros((0, 3, 3)), np.zeros((0, 2), np.int64), np.zeros(0, np.int64))
+        hold, move = int(rig.ft_calibration_hold_s * 1e9), int(rig.ft_calibration_move_s * 1e9)
+        rest = hold // 2
+        total = P * (move + hold) + move + rest
+        t0 = start_ns - total
+        rots = np.stack([_rot("z", roll) @ _rot("y", pitch) for roll, pitch in _CAL_POSES[:P]])
+        knots = [t0]
+        holds = []
+        t = t0
+        for _ in range(P):
+            t += move
+            holds.append((t, t + hold))
+            knots.append(t)
+            t += hold
+            knots.append(t)
+        knots.append(t + move)
+        return cls(t0, rots, np.asarray(holds, dtype=np.int64), np.asarray(knots, dtype=np.int64))
+
+    def local_rotation(self, t_ns: npt.NDArray[np.int64]) -> F64:
+        """(n, 3, 3) sensor orientation relative to home at times ``t_ns`` (identity outside the prelude)."""
+        from scipy.spatial.transform import Rotation
+
+        t = np.asarray(t_ns, dtype=np.int64)
+        out = np.repeat(np.eye(3)[None], len(t), axis=0)
+        if len(self.rotations) == 0:
+            return out
+        poses = [np.eye(3), *self.rotations, np.eye(3)]  # home, 1..P, home
+        k = self.knots_ns
+        for i in range(len(poses) - 1):
+            a, b = k[2 * i], k[2 * i + 1]  # moving from poses[i] to poses[i + 1]
+            sel = (t >= a) & (t < b)
+            if sel.any():
+                x = np.clip((t[sel] - a) / (b - a), 0.0, 1.0)
+                x = x * x * (3.0 - 2.0 * x)
+                rel = Rotation.from_matrix(poses[i].T @ poses[i + 1]).as_rotvec()
+                out[sel] = poses[i] @ Rotation.from_rotvec(x[:, None] * rel[None, :]).as_matrix()
+            if i + 1 < len(poses) - 1:
+                h = (t >= b) & (t < k[2 * i + 2])
+                out[h] = poses[i + 1]
+        return out
 
 
 def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
@@ -1035,8 +1120,10 @@ def simulate_session(
     frame_t = start + np.rint(np.arange(n) * cam_period).astype(np.int64)
     t_end = int(frame_t[-1] + cam_period)  # the session covers [start, t_end)
     duration = t_end - start
-    ft_t = _times_ns(start, cfg.ft.rate_hz, t_end - 1)
-    tf_t = _times_ns(start, cfg.rig.tf_rate_hz, t_end - 1)
+    schedule = _CalibrationSchedule.make(cfg.rig, start)
+    t_first = schedule.t_first_ns
+    ft_t = _times_ns(t_first, cfg.ft.rate_hz, t_end - 1)
+    tf_t = _times_ns(t_first, cfg.rig.tf_rate_hz, t_end - 1)
     rob = cfg.robustness
     frame_stamp = _jitter(rng_jit, frame_t, rob.jitter_ms)
     frame_log = _jitter(rng_jit, frame_t + int(cfg.camera.latency_ms * 1e6), rob.jitter_ms)
@@ -1059,9 +1146,15 @@ def simulate_session(
 
     R_st, t_st = rig.T_sensor_tool[:3, :3], rig.T_sensor_tool[:3, 3]
     R_ws = (rig.T_world_tool @ _inv(rig.T_sensor_tool))[:3, :3]
-    weight_s = R_ws.T @ (mass * g_world)
+    weight_home_s = R_ws.T @ (mass * g_world)
     com_s = R_st @ com + t_st
-    weight_wrench = np.concatenate([weight_s, np.cross(com_s, weight_s)])
+
+    def weight_wrench(t_ns: npt.NDArray[np.int64]) -> F64:
+        """(n, 6) wrench of the tool's weight on the sensor (sensor frame) as the wrist turns."""
+        L = schedule.local_rotation(t_ns)  # R_sensorhome_sensor (n, 3, 3)
+        w_s = np.einsum("nji,j->ni", L, weight_home_s)
+        return np.concatenate([w_s, np.cross(com_s[None, :], w_s)], axis=1)
+
     bias = np.concatenate([np.asarray(cfg.ft.bias_force_N, float), np.asarray(cfg.ft.bias_torque_Nm, float)])
 
     def contact_points_deformed(forces: F64, wts: list[list[tuple[int, float]]]) -> F64:
@@ -1082,7 +1175,7 @@ def simulate_session(
     # F/T stream (noiseless truth + noise)
     ft_forces, _, _, ft_wts = contact_state(ft_t)
     ft_pts = contact_points_deformed(ft_forces, ft_wts)
-    ft_true = bias[None, :] + weight_wrench[None, :] + sensor_contact_wrench(ft_forces, ft_pts)
+    ft_true = bias[None, :] + weight_wrench(ft_t) + sensor_contact_wrench(ft_forces, ft_pts)
     noise_sd = np.array([cfg.ft.noise_force_N] * 3 + [cfg.ft.noise_torque_Nm] * 3)
     ft_meas = ft_true + rng_ft.standard_normal(ft_true.shape) * noise_sd
 
@@ -1135,16 +1228,21 @@ def simulate_session(
 
             small: list[tuple[int, int, str, Any]] = []  # (log_time, order, topic, msg)
             statics = [
-                msgs.transform("tfs", start, names.world, names.base, rig.T_world_base),
-                msgs.transform("tfs", start, names.flange, names.ft_sensor, rig.T_flange_sensor),
-                msgs.transform("tfs", start, names.ft_sensor, names.tool, rig.T_sensor_tool),
-                msgs.transform("tfs", start, names.world, names.camera_link, rig.T_world_link),
-                msgs.transform("tfs", start, names.camera_link, names.camera_optical, rig.T_link_optical),
+                msgs.transform("tfs", t_first, names.world, names.base, rig.T_world_base),
+                msgs.transform("tfs", t_first, names.flange, names.ft_sensor, rig.T_flange_sensor),
+                msgs.transform("tfs", t_first, names.ft_sensor, names.tool, rig.T_sensor_tool),
+                msgs.transform("tfs", t_first, names.world, names.camera_link, rig.T_world_link),
+                msgs.transform("tfs", t_first, names.camera_link, names.camera_optical, rig.T_link_optical),
             ]
-            small.append((start - 1_000_000, 0, topics.tf_static, msgs.tf(statics)))
+            small.append((t_first - 1_000_000, 0, topics.tf_static, msgs.tf(statics)))
             tf_lat = 500_000
-            for t in tf_t:
-                tr = msgs.transform("tf", int(t), names.base, names.flange, rig.T_base_flange)
+            T_world_sensor = rig.T_world_tool @ _inv(rig.T_sensor_tool)
+            L_tf = schedule.local_rotation(tf_t)
+            for t, L in zip(tf_t, L_tf, strict=True):
+                T_ws = T_world_sensor.copy()
+                T_ws[:3, :3] = T_world_sensor[:3, :3] @ L
+                T_bf = _inv(rig.T_world_base) @ T_ws @ _inv(rig.T_flange_sensor)
+                tr = msgs.transform("tf", int(t), names.base, names.flange, T_bf)
                 small.append((int(t) + tf_lat, 1, topics.tf, msgs.tf([tr])))
             for j in range(len(ft_t)):
                 small.append(
@@ -1152,11 +1250,11 @@ def simulate_session(
                 )
             if rob.extra_topics:
                 q0 = np.array([0.0, -0.6, 0.0, -2.1, 0.0, 1.5, 0.8])
-                for t in _times_ns(start, 100.0, t_end - 1):
+                for t in _times_ns(t_first, 100.0, t_end - 1):
                     q = q0 + rng_extra.normal(scale=1e-4, size=7)
                     small.append((int(t) + 300_000, 3, topics.joint_states, msgs.joint_state("js", int(t), q)))
                 color = np.full((120, 160, 3), 128, dtype=np.uint8)
-                for t in _times_ns(start, 5.0, t_end - 1):
+                for t in _times_ns(t_first, 5.0, t_end - 1):
                     small.append(
                         (
                             int(t) + 20_000_000,
@@ -1165,7 +1263,7 @@ def simulate_session(
                             msgs.image("col", int(t), "camera_color_optical_frame", color, "rgb8"),
                         )
                     )
-                for t in _times_ns(start, 1.0, t_end - 1):
+                for t in _times_ns(t_first, 1.0, t_end - 1):
                     small.append((int(t) + 100_000, 5, topics.status, msgs.string("state: holding tool")))
             small.sort(key=lambda e: (e[0], e[1]))
 
@@ -1246,6 +1344,8 @@ def simulate_session(
             "fem_reaction_moment_sensor_Nm": fem_moment_sensor,
             "station_points_m": load.station_points,
             "ft_time_ns": ft_t,
+            "ft_calibration_holds_ns": schedule.holds_ns,
+            "ft_calibration_R_sensorhome_sensor": schedule.rotations,
             "ft_wrench": ft_true,
             "ft_bias_force_N": bias[:3].copy(),
             "ft_bias_torque_Nm": bias[3:].copy(),
@@ -1291,7 +1391,7 @@ def simulate_session(
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
 
-    all_log = [int(start - 1_000_000), int(frame_log[written].max()), int(ft_log.max()), int(tf_t.max() + 500_000)]
+    all_log = [int(t_first - 1_000_000), int(frame_log[written].max()), int(ft_log.max()), int(tf_t.max() + 500_000)]
     return SessionInfo(
         log_path=log_path,
         truth_path=truth_path,

@@ -37,6 +37,7 @@ def build_config(
     topics: tuple[str, ...],
     mesh_size: float | None,
     overwrite: bool,
+    ft_calibration_poses: int = 0,
 ) -> SessionConfig:
     """The :class:`SessionConfig` the command line describes (defaults elsewhere)."""
     base = SessionConfig()
@@ -52,6 +53,7 @@ def build_config(
             base.robustness, drop_depth_fraction=drop_depth, jitter_ms=jitter_ms, extra_topics=extra_topics
         ),
         topics=replace(base.topics, **_topic_overrides(topics)),
+        rig=replace(base.rig, ft_calibration_poses=ft_calibration_poses),
     )
     if mesh_size is not None:
         cfg = replace(cfg, mesh_size_m=mesh_size)
@@ -101,6 +103,13 @@ def build_config(
     help=f"Rename a topic; ROLE is one of {', '.join(_ROLES)}. Repeatable.",
 )
 @click.option("--mesh-size", type=float, default=None, help="FEM element size in metres (default 0.0045).")
+@click.option(
+    "--ft-calibration-poses",
+    type=click.IntRange(0, 8),
+    default=0,
+    show_default=True,
+    help="Unloaded wrist orientations held before the session (for `calibrate ft`).",
+)
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 def command(
     out: Path,
@@ -115,6 +124,7 @@ def command(
     extra_topics: bool,
     topics: tuple[str, ...],
     mesh_size: float | None,
+    ft_calibration_poses: int,
     overwrite: bool,
 ) -> None:
     """Write a synthetic session OUT (+ OUT's .truth.npz sidecar): a robot holds a tool, a load deforms it."""
@@ -130,6 +140,7 @@ def command(
         topics=topics,
         mesh_size=mesh_size,
         overwrite=overwrite,
+        ft_calibration_poses=ft_calibration_poses,
     )
     from tqdm import tqdm
 

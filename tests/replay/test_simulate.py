@@ -348,6 +348,44 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path, sessions: dict[str, Sessi
     assert list(tmp_path.iterdir()) == []  # nothing half-written
 
 
+def test_ft_calibration_prelude_turns_the_wrist_unloaded(tmp_path: Path) -> None:
+    base = _cfg(format="ros1", frames=12)
+    cfg = replace(
+        base,
+        camera=replace(base.camera, width=160, height=120, focal_px=154.0),
+        rig=replace(base.rig, ft_calibration_poses=6),
+    )
+    info = simulate_session(tmp_path / "cal", config=cfg)
+    t = np.load(info.truth_path, allow_pickle=False)
+    holds = t["ft_calibration_holds_ns"]
+    assert holds.shape == (6, 2)
+    assert holds[-1, 1] < t["frame_time_ns"][0]
+    msgs = _read(info.log_path)
+    assert min(tt for tt, _ in msgs[WRENCH]) < holds[0, 0]
+    edges_static = _tf_tree({"/tf_static": msgs["/tf_static"]})
+    tf_dyn = [(_stamp_ns(m.transforms[0].header), _pose(m.transforms[0])) for _, m in msgs["/tf"]]
+    mass = float(t["mass_kg"])
+    gravity_dirs = []
+    for a, b in holds:
+        mid = (a + b) // 2
+        T_bf = min(tf_dyn, key=lambda e: abs(e[0] - mid))[1]
+        T_ws = edges_static[("world", "base")] @ T_bf @ edges_static[("flange", "ft_sensor")]
+        g_s = T_ws[:3, :3].T @ np.array([0.0, 0.0, -9.80665])
+        gravity_dirs.append(g_s)
+        # hold the middle half of the hold: the wrist is still there
+        f = np.array(
+            [
+                [m.wrench.force.x, m.wrench.force.y, m.wrench.force.z]
+                for _, m in msgs[WRENCH]
+                if a + (b - a) // 4 <= _stamp_ns(m.header) < b - (b - a) // 4
+            ]
+        )
+        expected = t["ft_bias_force_N"] + mass * g_s
+        assert np.all(np.abs(f.mean(axis=0) - expected) < 5 * 0.05 / np.sqrt(len(f)))
+    # the orientations span gravity directions well enough to separate bias from payload
+    assert np.linalg.matrix_rank(np.array(gravity_dirs), tol=1.0) == 3
+
+
 def test_interrupted_simulation_leaves_nothing(tmp_path: Path) -> None:
     def interrupt(done: int, total: int) -> None:
         if done == 5:
