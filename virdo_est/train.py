@@ -841,10 +841,15 @@ def output_paths(model_path: str | os.PathLike[str]) -> dict[str, Path]:
 # ---------------------------------------------------------------------------------------------- datasets
 
 
-def training_data_from_dataset(dataset: Any, *, max_bcs_per_object: int | None = None) -> TrainingData:
+def training_data_from_dataset(
+    dataset: Any, *, max_bcs_per_object: int | None = None, val_split: str = "train"
+) -> TrainingData:
     """Adapter: a dataset directory (path) or a loaded ``virdo_est.dataset.Dataset`` → :class:`TrainingData`.
 
-    Train-split BCs become ``train`` scenes, test-split BCs ``val`` scenes (used only for early stopping).
+    Train-split BCs become ``train`` scenes. ``val_split`` picks what early stopping of the deformation
+    stage watches: ``"train"`` (default) validates on (a spread of) the training BCs, so the test split stays
+    unseen until evaluation; ``"test"`` puts the test-split BCs in ``val`` (model selection then sees them,
+    which makes test metrics optimistic).
     The object table takes ``center_m``/``scale_m`` from the manifest and the nominal mesh from
     ``nominal.npz`` (``mesh_vertices_m`` converted to the normalised frame, ``mesh_faces``).
     """
@@ -864,12 +869,16 @@ def training_data_from_dataset(dataset: Any, *, max_bcs_per_object: int | None =
                                   mesh_faces=np.asarray(arr["mesh_faces"], np.int32)))
         nominal.append(_scene_from_arrays(arr, i, f"{entry.name}/nominal", deformed=False))
         index[entry.name] = i
+    if val_split not in ("train", "test"):
+        raise ConfigError(f"val_split must be 'train' or 'test', got {val_split!r}")
     train_s: list[Scene] = []
     val_s: list[Scene] = []
     counts: dict[str, int] = {}
     for bc in dataset.bcs:
         if bc.object not in index:
             raise DatasetError(f"BC {bc.bc} names an unknown object {bc.object!r}")
+        if bc.split != "train" and val_split != "test":
+            continue
         if bc.split == "train" and max_bcs_per_object is not None:
             if counts.get(bc.object, 0) >= max_bcs_per_object:
                 continue

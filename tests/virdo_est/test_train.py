@@ -250,10 +250,12 @@ def test_dataset_adapter_maps_documented_arrays(data: TrainingData) -> None:
             self.objects = [_FakeObject("sphere", data.nominal[0]), _FakeObject("box", data.nominal[1])]
             self.bcs = bcs
 
-    td = training_data_from_dataset(FakeDataset([
+    fake = FakeDataset([
         _FakeBC("sphere", 0, "train", data.train[0]), _FakeBC("box", 3, "test", data.val[-1]),
         _FakeBC("box", 1, "train", data.train[-1]),
-    ]))
+    ])
+    assert training_data_from_dataset(fake).val == []  # by default the test split stays unseen
+    td = training_data_from_dataset(fake, val_split="test")
     assert [o.name for o in td.objects] == ["sphere", "box"]
     # mesh converted to the normalised frame: (x_m - center) / scale
     assert np.allclose(td.objects[0].mesh_vertices[1], [1.0, 0.0, 0.0])
