@@ -635,7 +635,9 @@ def train(
     checkpoint: path of the resumable checkpoint file (written every ``config.checkpoint_every`` epochs and
     at each stage's end; None = no checkpoints); resume: continue from it (ModelFileError if it is missing
     or bad, ConfigError if it was made with another config, apart from epoch counts and time budgets);
-    progress: show a tqdm bar; on_epoch: called with every epoch's record.
+    progress: show a tqdm bar; on_epoch: called with every epoch's record. Resuming a finished run with
+    more deformation epochs continues that stage (unless it had stopped early); finished stages are not
+    re-run otherwise.
     """
     config = config or TrainConfig.for_profile("cpu")
     ckpt = Path(checkpoint) if checkpoint is not None else None
@@ -661,6 +663,10 @@ def train(
         model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         state = _state_from_json(meta["state"])
         resumed = (meta, tensors)
+        last = STAGES[-1]
+        if (last in state.finished and state.stage == last and not state.stopped_early.get(last, False)
+                and config.stage(last).epochs > state.epochs_run.get(last, 0)):
+            state.finished.remove(last)  # a finished run asked for more epochs: continue its last stage
 
     nominal_nodes = [s.surface_nodes for s in data.nominal]
     for stage in STAGES:
@@ -751,7 +757,7 @@ def train(
         state.stopped_early[stage] = stopped
         state.finished.append(stage)
         if ckpt is not None:
-            save_checkpoint(ckpt, model, optimizer, best_state=None, state=state, config=config)
+            save_checkpoint(ckpt, model, optimizer, best_state=best_state, state=state, config=config)
     model.eval()
     return TrainResult(model=model, history=state.history, best_val_cd=dict(state.best_val_cd),
                        epochs_run=dict(state.epochs_run), seconds=dict(state.seconds),
@@ -945,6 +951,8 @@ def train_dataset(
     data = training_data_from_dataset(dataset)
     atomic_write(paths["config"], json.dumps(config.to_dict(), indent=2, sort_keys=True))
     history: list[EpochRecord] = []
+    if resume and paths["checkpoint"].is_file():  # keep the curves of the interrupted part of the run
+        history = list(_state_from_json(load_checkpoint(paths["checkpoint"])[0]["state"]).history)
 
     def log(record: EpochRecord) -> None:
         history.append(record)

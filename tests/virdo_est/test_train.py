@@ -158,7 +158,8 @@ def test_resume_refuses_other_config_and_bad_checkpoint(data: TrainingData, tmp_
     # more epochs is allowed (extends a run)
     longer = dataclasses.replace(_tiny(2), deform=dataclasses.replace(_tiny(2).deform, epochs=3))
     res = train(small, config=longer, checkpoint=ckpt, resume=True, progress=False)
-    assert res.epochs_run["nominal"] == 2
+    assert res.epochs_run == {"nominal": 2, "deform": 3}
+    assert [(r.stage, r.epoch) for r in res.history][-2:] == [("deform", 1), ("deform", 2)]
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x00" * 20)
     with pytest.raises(ModelFileError, match=r"bad\.safetensors: corrupt checkpoint"):

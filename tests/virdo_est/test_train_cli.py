@@ -49,9 +49,9 @@ def test_train_command_writes_model_and_side_files(fake_dataset: Path, tmp_path:
     assert len((out.parent / "m.losses.csv").read_text().splitlines()) == 1 + 4
     # --resume with more epochs continues the deformation stage from the checkpoint
     res2 = runner.invoke(main, ["train", str(fake_dataset), "--out", str(out), "--quick", "--epochs", "3",
-                                "--resume", "--no-progress"])
+                                "--resume", "--json"])
     assert res2.exit_code == 0, res2.output
-    assert "wrote" in res2.output
+    assert json.loads(res2.output)["epochs_run"] == {"nominal": 2, "deform": 3}
 
 
 def test_train_command_errors_are_one_line(tmp_path: Path) -> None:
