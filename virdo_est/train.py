@@ -663,10 +663,10 @@ def train(
         model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         state = _state_from_json(meta["state"])
         resumed = (meta, tensors)
-        last = STAGES[-1]
-        if (last in state.finished and state.stage == last and not state.stopped_early.get(last, False)
-                and config.stage(last).epochs > state.epochs_run.get(last, 0)):
-            state.finished.remove(last)  # a finished run asked for more epochs: continue its last stage
+        final = STAGES[-1]
+        if (final in state.finished and state.stage == final and not state.stopped_early.get(final, False)
+                and config.stage(final).epochs > state.epochs_run.get(final, 0)):
+            state.finished.remove(final)  # a finished run asked for more epochs: continue its last stage
 
     nominal_nodes = [s.surface_nodes for s in data.nominal]
     for stage in STAGES:
