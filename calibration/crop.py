@@ -262,24 +262,27 @@ def crop_object_cloud(
     cfg = config or CropConfig()
     frame = out_frame if out_frame is not None else box.frame
     T_box_camera = T_camera_box.inverse()
-    roi = roi_of_points(T_camera_box.apply(box.corners()), intrinsics)
+    corners_cam = T_camera_box.apply(box.corners())
+    roi = roi_of_points(corners_cam, intrinsics)
 
     def empty(reason: str, **counts: int) -> ObjectCloud:
         return ObjectCloud(np.zeros((0, 3)), CropStatus.EMPTY, frame, reason, roi=roi, **counts)
 
     if roi.empty:
         return empty("the crop box does not project into the image")
+    # every point of the box lies within the depth range of its corners: cull the rest while masking
+    z_corners = corners_cam[:, 2]
     dp = depth_to_points(
         depth,
         intrinsics,
         depth_scale_m=cfg.depth_scale_m,
         roi=roi,
-        min_depth_m=cfg.min_depth_m,
-        max_depth_m=cfg.max_depth_m,
+        min_depth_m=max(cfg.min_depth_m, float(z_corners.min())),
+        max_depth_m=min(cfg.max_depth_m, float(z_corners.max())),
     )
     n_roi = len(dp.points)
     if n_roi == 0:
-        return empty("no valid depth inside the crop box's image region")
+        return empty("no point in the crop box (no valid depth in its image region and depth range)")
     P_box = T_box_camera.apply(dp.points)
     inside = box.contains(P_box)
     for ex in exclude:

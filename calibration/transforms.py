@@ -47,11 +47,15 @@ class RigidTransform:
 
     rotation: Rotation = field(default_factory=Rotation.identity)
     translation: FloatArray = field(default_factory=lambda: np.zeros(3))
+    _R: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.rotation.single:
             raise CalibrationError("RigidTransform.rotation must be a single rotation, not a stack")
         object.__setattr__(self, "translation", _vec3(self.translation, name="translation"))
+        R = np.asarray(self.rotation.as_matrix(), dtype=np.float64)
+        R.setflags(write=False)
+        object.__setattr__(self, "_R", R)  # cached for apply(): a matmul beats Rotation.apply on large clouds
 
     # construction -----------------------------------------------------------------------------------------
     @classmethod
@@ -100,8 +104,8 @@ class RigidTransform:
 
     @property
     def rotation_matrix(self) -> FloatArray:
-        """(3, 3) float64 rotation matrix."""
-        return np.asarray(self.rotation.as_matrix(), dtype=np.float64)
+        """(3, 3) float64 rotation matrix (a copy)."""
+        return np.array(self._R)
 
     # algebra ----------------------------------------------------------------------------------------------
     def inverse(self) -> RigidTransform:
@@ -120,14 +124,14 @@ class RigidTransform:
         P = np.asarray(points, dtype=np.float64)
         if P.shape[-1:] != (3,) or P.ndim not in (1, 2):
             raise CalibrationError(f"points: expected shape (N, 3) or (3,), got {P.shape}")
-        return np.asarray(self.rotation.apply(P), dtype=np.float64) + self.translation
+        return np.asarray(P @ self._R.T + self.translation, dtype=np.float64)
 
     def apply_vectors(self, vectors: ArrayLike) -> FloatArray:
         """Rotate direction vectors (N, 3) or (3,) (forces, normals) from the source to the target frame."""
         V = np.asarray(vectors, dtype=np.float64)
         if V.shape[-1:] != (3,) or V.ndim not in (1, 2):
             raise CalibrationError(f"vectors: expected shape (N, 3) or (3,), got {V.shape}")
-        return np.asarray(self.rotation.apply(V), dtype=np.float64)
+        return np.asarray(V @ self._R.T, dtype=np.float64)
 
     def interpolate(self, other: RigidTransform, alpha: float) -> RigidTransform:
         """Slerp the rotation and lerp the translation: ``alpha = 0`` gives self, ``1`` gives ``other``."""

@@ -122,7 +122,6 @@ def test_empty_crop_is_a_result_not_an_exception(make_scene: Callable) -> None:
     assert cloud.status is CropStatus.EMPTY
     assert cloud.points_m.shape == (0, 3)
     assert "no point in the crop box" in cloud.reason
-    assert cloud.n_roi > 0
     behind = RigidTransform(Rotation.identity(), np.array([0.0, 0.0, -1.0]))
     cloud2 = crop_object_cloud(scene.depth_m, scene.intrinsics, T_camera_box=behind, box=box)
     assert cloud2.empty
