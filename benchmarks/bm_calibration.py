@@ -11,7 +11,8 @@ the median wall time of:
   the baseline in the same run: Open3D's ``PointCloud.create_from_depth_image`` on the same image (ratio);
 - ``crop_object_cloud`` (ROI -> back-project -> box -> table half-space -> 3 mm voxel -> statistical
   outliers), against the naive full-frame order (back-project all -> crop -> voxel -> outliers) as baseline;
-- the table-plane RANSAC (once per session) and a hand-eye solve on 30 pose pairs.
+- the table-plane RANSAC (once per session) and a hand-eye solve on 30 pose pairs;
+- the hand-eye accuracy over ``--handeye-trials`` random problems (median / max error of the transform).
 
 The issue's target: depth -> points at 640x480 in < 10 ms.
 """
@@ -101,6 +102,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=30)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--handeye-trials", type=int, default=20, help="Monte-Carlo trials of the hand-eye accuracy.")
     args = ap.parse_args()
     import open3d as o3d
 
@@ -155,6 +157,30 @@ def main() -> None:
         A.append(a)
         B.append(X.inverse() @ a @ Y)
     out["hand_eye_30_pairs_ms"] = timeit(lambda: calibrate_hand_eye(A, B), 5)
+
+    # hand-eye accuracy: 30 pose pairs, +-35 deg / +-12 cm; FK noise 0.01 deg / 0.05 mm, target 0.05 deg / 0.2 mm
+    for setup in ("eye_in_hand", "eye_to_hand"):
+        errs = []
+        for trial in range(args.handeye_trials):
+            r = np.random.default_rng(100 + trial)
+            X = RigidTransform(Rotation.random(random_state=r), r.uniform(-0.5, 0.5, 3))
+            Y = RigidTransform(Rotation.random(random_state=r), r.uniform(-0.5, 0.5, 3))
+            A, B = [], []
+            for _ in range(30):
+                a = RigidTransform(Rotation.from_rotvec(r.uniform(-1, 1, 3) * np.deg2rad(35)),
+                                   np.array([0.5, 0.0, 0.4]) + r.uniform(-0.12, 0.12, 3))  # fmt: skip
+                b = X.inverse() @ (a.inverse() if setup == "eye_in_hand" else a) @ Y
+                a = RigidTransform(Rotation.from_rotvec(r.normal(0, np.deg2rad(0.01), 3)) * a.rotation,
+                                   a.translation + r.normal(0, 0.05e-3, 3))  # fmt: skip
+                b = RigidTransform(Rotation.from_rotvec(r.normal(0, np.deg2rad(0.05), 3)) * b.rotation,
+                                   b.translation + r.normal(0, 0.2e-3, 3))  # fmt: skip
+                A.append(a)
+                B.append(b)
+            res = calibrate_hand_eye(A, B, setup=setup)
+            errs.append((np.rad2deg(res.transform.angle_to(X)), res.transform.distance_to(X) * 1e3))
+        e = np.array(errs)
+        out[f"hand_eye_{setup}_deg_median_max"] = f"{np.median(e[:, 0]):.4f} / {e[:, 0].max():.4f}"
+        out[f"hand_eye_{setup}_mm_median_max"] = f"{np.median(e[:, 1]):.3f} / {e[:, 1].max():.3f}"
 
     width = max(len(k) for k in out)
     for k, v in out.items():
