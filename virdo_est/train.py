@@ -232,20 +232,23 @@ class TrainConfig:
     def for_profile(cls, profile: str = "cpu", *, quick: bool = False) -> TrainConfig:
         """The shipped schedules.
 
-        ``cpu``: the cpu network profile, lr 1e-3 / 5e-4 (the public 1e-4 / 5e-5 are far too slow for a
-        CPU-hour), 6 scenes × 3000 points per step, sized to train 6 objects × 20 BCs in ≤ 60 min on 2
-        cores. ``paper``: the paper-sized network with the public code's schedule. ``quick``: ~1 minute.
+        ``cpu``: the cpu network profile; Adam lr 1e-3 (stage 1) / 5e-4 (stage 2) — the public 1e-4 / 5e-5
+        are far too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`; stage 1 takes 2 scenes ×
+        3000 points per step (many small steps fit the nominal shapes faster than few large ones), stage 2
+        4 scenes × 3000 points; each stage is capped in wall time (15 + 40 min) so 6 objects × 20 BCs train
+        in ≤ 60 min on 2 cores. ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
+        ``quick``: ~1 minute in all (smoke runs).
         """
         model = ModelConfig.profile(profile)
         if profile == "paper" and not quick:
             return cls(model=model)
         losses = LossWeights(sdf=CPU_SDF_WEIGHT)
-        nominal = StageConfig(epochs=600, lr=1e-3, scenes_per_step=6, points_per_scene=4000, val_every=50,
-                              patience=4, time_budget_s=900.0, losses=losses)
-        deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=6, points_per_scene=3000, val_every=10,
-                             patience=4, time_budget_s=2400.0, losses=losses)
+        nominal = StageConfig(epochs=2000, lr=1e-3, scenes_per_step=2, points_per_scene=3000, val_every=100,
+                              patience=5, time_budget_s=900.0, losses=losses)
+        deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
+                             patience=5, time_budget_s=2400.0, losses=losses)
         if quick:
-            nominal = dataclasses.replace(nominal, epochs=60, val_every=30, points_per_scene=2000,
+            nominal = dataclasses.replace(nominal, epochs=150, val_every=50, points_per_scene=2000,
                                           time_budget_s=25.0)
             deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500,
                                          time_budget_s=30.0)
@@ -727,7 +730,7 @@ def train(
                     if val_cd < state.best * (1.0 - st.min_improvement):
                         state.best, state.bad_validations = val_cd, 0
                         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                    else:
+                    elif math.isfinite(state.best):  # no surface yet (CD = inf) does not use up patience
                         state.bad_validations += 1
                 seconds = time.perf_counter() - t0
                 state.stage_seconds += seconds
