@@ -119,6 +119,8 @@ from virdo_est.render import (
     apply_depth_noise,
     encode_16uc1_mm,
     look_at,
+    overlay,
+    projected_roi,
     render_depth,
 )
 
@@ -1207,6 +1209,12 @@ def simulate_session(
     if cfg.rig.table:
         static_meshes.append(_box_mesh((-0.5, -0.8, -0.04), (1.3, 0.8, 0.0)))
     intr = cfg.camera.intrinsics()
+    # the static scene is rendered once; per frame only the tool, in the window its vertices project into
+    t0 = time.perf_counter()
+    background = (
+        render_depth(static_meshes, intrinsics=intr, T_world_cam=rig.T_world_optical) if static_meshes else None
+    )
+    timings["render"] += time.perf_counter() - t0
 
     # --- write ---
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{log_path.name}.", suffix=".tmp", dir=log_path.parent))
@@ -1277,11 +1285,10 @@ def simulate_session(
                         progress(i + 1, n)
                     continue
                 t0 = time.perf_counter()
-                res = render_depth(
-                    [(_apply(rig.T_world_tool, V), faces), *static_meshes],
-                    intrinsics=intr,
-                    T_world_cam=rig.T_world_optical,
-                )
+                V_world = _apply(rig.T_world_tool, V)
+                roi = projected_roi(V_world, intrinsics=intr, T_world_cam=rig.T_world_optical)
+                front = render_depth([(V_world, faces)], intrinsics=intr, T_world_cam=rig.T_world_optical, roi=roi)
+                res = front if background is None else overlay(background, front, id_offset=len(static_meshes))
                 t1 = time.perf_counter()
                 depth = apply_depth_noise(res, intrinsics=intr, config=cfg.camera.noise, rng=rng_depth)
                 data: npt.NDArray[Any] = (

@@ -44,6 +44,8 @@ __all__ = [
     "decode_16uc1_mm",
     "encode_16uc1_mm",
     "look_at",
+    "overlay",
+    "projected_roi",
     "render_depth",
     "render_partial_view",
     "transform_points",
@@ -257,13 +259,18 @@ def _cached_rays(intrinsics: CameraIntrinsics) -> npt.NDArray[np.float64]:
 
 
 def render_depth(
-    meshes: Sequence[MeshLike], *, intrinsics: CameraIntrinsics, T_world_cam: npt.ArrayLike
+    meshes: Sequence[MeshLike],
+    *,
+    intrinsics: CameraIntrinsics,
+    T_world_cam: npt.ArrayLike,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> RenderResult:
     """Ray-cast the meshes (all in the world frame) from a pinhole camera; noiseless.
 
     ``meshes``: a sequence of ``(vertices (V, 3) metres, world frame, faces (F, 3) int)``; the mesh id of a
-    pixel is the position of its mesh in this sequence. Returns a :class:`RenderResult` (z-depth, mesh id,
-    incidence).
+    pixel is the position of its mesh in this sequence. ``roi`` ``(u0, v0, u1, v1)`` (pixels, half-open) casts
+    only the rays of that window (the rest of the image reads "no hit"); see :func:`projected_roi`. Returns a
+    full-size :class:`RenderResult` (z-depth, mesh id, incidence).
     """
     import open3d as o3d
 
@@ -290,24 +297,78 @@ def render_depth(
         geometry_ids.append(int(gid))
 
     d_cam, inv_norm = _cached_rays_and_inv_norm(intrinsics)
+    H, W = intrinsics.height, intrinsics.width
+    u0, v0, u1, v1 = (0, 0, W, H) if roi is None else roi
+    if not (0 <= u0 <= u1 <= W and 0 <= v0 <= v1 <= H):
+        raise RenderError(f"roi {roi} is not a window of the {W}x{H} image (u0, v0, u1, v1 half-open)")
+    depth = np.full((H, W), np.nan, dtype=np.float32)
+    mesh_id = np.full((H, W), -1, dtype=np.int32)
+    cos = np.zeros((H, W), dtype=np.float32)
+    if u1 == u0 or v1 == v0:
+        return RenderResult(depth_m=depth, mesh_id=mesh_id, cos_incidence=cos, T_world_cam=T)
     R = T[:3, :3]
-    rays = np.empty((intrinsics.height, intrinsics.width, 6), dtype=np.float32)
+    rays = np.empty((v1 - v0, u1 - u0, 6), dtype=np.float32)
     rays[..., :3] = T[:3, 3]
-    np.matmul(d_cam, R.T, out=rays[..., 3:], casting="same_kind")
+    np.matmul(d_cam[v0:v1, u0:u1], R.T, out=rays[..., 3:], casting="same_kind")
     ans = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=0)
     t_hit = ans["t_hit"].numpy()
     gids = ans["geometry_ids"].numpy()
     normals = ans["primitive_normals"].numpy()
 
     hit = np.isfinite(t_hit)
-    depth = np.where(hit, t_hit, np.float32(np.nan)).astype(np.float32, copy=False)
+    depth[v0:v1, u0:u1] = np.where(hit, t_hit, np.float32(np.nan))
     lut = np.full(max(geometry_ids) + 1, -1, dtype=np.int32)
     lut[np.asarray(geometry_ids)] = np.arange(len(geometry_ids), dtype=np.int32)
-    mesh_id = np.full(t_hit.shape, -1, dtype=np.int32)
-    mesh_id[hit] = lut[gids[hit].astype(np.int64)]
+    ids = np.full(t_hit.shape, -1, dtype=np.int32)
+    ids[hit] = lut[gids[hit].astype(np.int64)]
+    mesh_id[v0:v1, u0:u1] = ids
     dots = np.einsum("hwc,hwc->hw", rays[..., 3:], normals)
-    cos = np.where(hit, np.abs(dots) * inv_norm, np.float32(0.0)).astype(np.float32, copy=False)
+    cos[v0:v1, u0:u1] = np.where(hit, np.abs(dots) * inv_norm[v0:v1, u0:u1], np.float32(0.0))
     return RenderResult(depth_m=depth, mesh_id=mesh_id, cos_incidence=cos, T_world_cam=T)
+
+
+def projected_roi(
+    points_world: npt.ArrayLike, *, intrinsics: CameraIntrinsics, T_world_cam: npt.ArrayLike, margin_px: int = 2
+) -> tuple[int, int, int, int] | None:
+    """The image window ``(u0, v0, u1, v1)`` (half-open, clipped) that holds every projected point, widened
+    by ``margin_px``; None when a point is behind (or within 1 mm of) the camera plane, so the whole image
+    must be cast. ``points_world`` (N, 3) metres: e.g. a mesh's vertices (a convex hull of the triangles).
+    """
+    P = transform_points(np.linalg.inv(_as_pose(T_world_cam, "T_world_cam")), points_world)
+    if len(P) == 0:
+        return (0, 0, 0, 0)
+    if np.any(P[:, 2] < 1e-3):
+        return None
+    u = intrinsics.fx * P[:, 0] / P[:, 2] + intrinsics.cx
+    v = intrinsics.fy * P[:, 1] / P[:, 2] + intrinsics.cy
+    W, H = intrinsics.width, intrinsics.height
+    u0 = int(np.clip(np.floor(u.min()) - margin_px, 0, W))
+    u1 = int(np.clip(np.ceil(u.max()) + 1 + margin_px, 0, W))
+    v0 = int(np.clip(np.floor(v.min()) - margin_px, 0, H))
+    v1 = int(np.clip(np.ceil(v.max()) + 1 + margin_px, 0, H))
+    return (u0, v0, max(u0, u1), max(v0, v1))
+
+
+def overlay(back: RenderResult, front: RenderResult, *, id_offset: int = 0) -> RenderResult:
+    """Compose two renders of the same camera: per pixel the nearer hit wins (opaque surfaces).
+
+    Equal to rendering both mesh lists together (``back``'s meshes first), with ``front``'s mesh ids shifted
+    by ``id_offset`` (the number of meshes in ``back``). Use it to render a static background once per session
+    and only the moving meshes (in a :func:`projected_roi` window) per frame.
+    """
+    if back.depth_m.shape != front.depth_m.shape:
+        raise RenderError(f"overlay: image shapes differ ({back.depth_m.shape} vs {front.depth_m.shape})")
+    if not np.allclose(back.T_world_cam, front.T_world_cam, atol=1e-12):
+        raise RenderError("overlay: the two renders come from different camera poses")
+    zb = np.where(np.isfinite(back.depth_m), back.depth_m, np.inf)
+    zf = np.where(np.isfinite(front.depth_m), front.depth_m, np.inf)
+    take = zf < zb
+    return RenderResult(
+        depth_m=np.where(take, front.depth_m, back.depth_m).astype(np.float32),
+        mesh_id=np.where(take, front.mesh_id + np.int32(id_offset), back.mesh_id).astype(np.int32),
+        cos_incidence=np.where(take, front.cos_incidence, back.cos_incidence).astype(np.float32),
+        T_world_cam=back.T_world_cam,
+    )
 
 
 def _discontinuity_edges(depth: npt.NDArray[np.float32], jump_m: float) -> npt.NDArray[np.bool_]:

@@ -15,6 +15,8 @@ from virdo_est.render import (
     decode_16uc1_mm,
     encode_16uc1_mm,
     look_at,
+    overlay,
+    projected_roi,
     render_depth,
     render_partial_view,
     transform_points,
@@ -226,3 +228,34 @@ def test_bad_input_raises_clear_errors() -> None:
         DepthNoiseConfig(speckle=1.5)
     with pytest.raises(RenderError, match="uint16"):
         decode_16uc1_mm(np.zeros((2, 2), np.float32))
+
+
+def test_roi_render_and_overlay_equal_the_joint_render() -> None:
+    K = CameraIntrinsics.d435_like(width=160, height=120, focal_px=150.0)
+    T = look_at(eye=[0.3, -0.2, 0.5], target=[0.0, 0.0, 0.05])
+    table, tf = _quad(np.zeros(3), np.array([0.0, 0.0, 1.0]), 2.0)
+    import open3d as o3d
+
+    box = o3d.geometry.TriangleMesh.create_box(0.1, 0.05, 0.03)
+    bV = np.asarray(box.vertices) + np.array([-0.05, -0.02, 0.05])
+    bF = np.asarray(box.triangles)
+    joint = render_depth([(table, tf), (bV, bF)], intrinsics=K, T_world_cam=T)
+    back = render_depth([(table, tf)], intrinsics=K, T_world_cam=T)
+    roi = projected_roi(bV, intrinsics=K, T_world_cam=T)
+    assert roi is not None
+    u0, v0, u1, v1 = roi
+    assert 0 < (u1 - u0) * (v1 - v0) < K.width * K.height / 2
+    front = render_depth([(bV, bF)], intrinsics=K, T_world_cam=T, roi=roi)
+    # every pixel that sees the box in the joint render lies inside the window
+    vv, uu = np.nonzero(joint.mesh_id == 1)
+    assert u0 <= uu.min() <= uu.max() < u1
+    assert v0 <= vv.min() <= vv.max() < v1
+    comp = overlay(back, front, id_offset=1)
+    np.testing.assert_array_equal(comp.mesh_id, joint.mesh_id)
+    np.testing.assert_allclose(comp.depth_m, joint.depth_m, atol=1e-6)
+    np.testing.assert_allclose(comp.cos_incidence, joint.cos_incidence, atol=1e-6)
+    assert projected_roi(np.array([[0.3, -0.2, 0.6]]), intrinsics=K, T_world_cam=T) is None  # behind the camera
+    with pytest.raises(RenderError, match="roi"):
+        render_depth([(bV, bF)], intrinsics=K, T_world_cam=T, roi=(0, 0, 500, 10))
+    with pytest.raises(RenderError, match="different camera poses"):
+        overlay(back, render_depth([(bV, bF)], intrinsics=K, T_world_cam=np.eye(4)))
