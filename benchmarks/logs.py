@@ -10,10 +10,11 @@ a fresh subprocess (so peak RSS is per run):
 - ``ours``: ``open_log`` -> ``select_topics`` -> ``align.frames`` (depth to float32 metres with invalid
   pixels as NaN, wrench interpolated at each stamp, camera info attached).
 
-Prints frames/s for both, their ratio (goal >= 0.8) and the peak RSS of ``ours`` (goal < 1 GB), with the
+Each reader runs ``--repeat`` times, interleaved, and the best run counts. Prints frames/s for both, their
+ratio (goal >= 0.8) and the peak RSS of ``ours`` (goal < 1 GB), with the
 machine. Usage::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/logs.py [--size-gb 1.0] [--keep DIR]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/logs.py [--size-gb 1.0] [--keep DIR] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -161,6 +162,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size-gb", type=float, default=1.0, help="depth payload per log (GB)")
     ap.add_argument("--keep", type=Path, default=None, help="write the logs here and keep them")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each reader (best is reported)")
     ap.add_argument("--child", nargs=2, metavar=("KIND", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -186,8 +188,12 @@ def main() -> None:
                     f"{label}: wrote {counts['frames']} depth frames + {counts['wrench']} wrench samples, "
                     f"{size:.2f} GB in {time.perf_counter() - t:.1f} s"
                 )
-            bare = run_child("bare", path)
-            ours = run_child("ours", path)
+            bares, ourss = [], []
+            for _ in range(args.repeat):  # interleaved, best of N: the machine is shared
+                bares.append(run_child("bare", path))
+                ourss.append(run_child("ours", path))
+            bare = min(bares, key=lambda r: r["seconds"])
+            ours = min(ourss, key=lambda r: r["seconds"])
             assert bare["frames"] == ours["frames"], (bare, ours)
             print(
                 f"{label}: bare rosbags {bare['fps']:.0f} frames/s ({bare['seconds']:.2f} s), "

@@ -152,12 +152,7 @@ class FrameAligner:
 
         for rec in self.source.messages(sel.topics(), self.start_ns, self.stop_ns):
             topic = rec.topic
-            if isinstance(rec, DepthImage) and topic == sel.depth:
-                stats.depth_images += 1
-                pending.append(rec)
-            elif isinstance(rec, CameraInfo) and topic == sel.camera_info:
-                info = rec
-            elif isinstance(rec, WrenchStamped) and topic == sel.wrench:
+            if topic == sel.wrench and isinstance(rec, WrenchStamped):  # the most frequent first
                 stats.wrench_samples += 1
                 t = self._t(rec)
                 if last_stamp is not None and t < last_stamp - self.tolerance_ns:
@@ -169,6 +164,11 @@ class FrameAligner:
                     i = bisect.bisect_right(w_t, t)
                     w_t.insert(i, t)
                     w_rec.insert(i, rec)
+            elif topic == sel.depth and isinstance(rec, DepthImage):
+                stats.depth_images += 1
+                pending.append(rec)
+            elif topic == sel.camera_info and isinstance(rec, CameraInfo):
+                info = rec
             elif isinstance(rec, TransformStamped):
                 stats.tf_records += 1
                 tf_buf.append(rec)

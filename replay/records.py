@@ -3,12 +3,14 @@
 Every record carries the topic it came from, ``log_time_ns`` (the time the recorder wrote it, the log's
 own clock) and ``header_stamp_ns`` (the sender's ``header.stamp``; for header-less messages such as
 ``geometry_msgs/Wrench`` it equals ``log_time_ns``), both ``int`` nanoseconds, and the ``frame_id`` the data
-is expressed in. Arrays are numpy, read-only views are never handed out: each record owns its arrays.
+is expressed in. Arrays are numpy; a record's arrays are not shared with other records (a depth image's
+``pixels`` may view the message buffer it was decoded from, read-only).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,20 +37,30 @@ class RawMessage:
 
 @dataclass(frozen=True)
 class DepthImage:
-    """A depth image.
+    """A depth image, in the camera frame ``frame_id`` (an ``*_optical_frame``: z forward).
 
-    ``depth_m`` (H, W) float32, metres, in the camera frame ``frame_id`` (an ``*_optical_frame``: z forward);
-    invalid pixels keep their recorded value, 0 (16UC1) or 0/NaN (32FC1): treat NaN and values <= 0 as
-    invalid (``calibration.depth_to_points`` does). ``encoding`` is the recorded encoding (``16UC1``/``mono16``
-    millimetres or ``32FC1`` metres).
+    ``pixels`` (H, W) as recorded (native byte order, row padding removed): uint16 millimetres for
+    ``16UC1``/``mono16``, float32 metres for ``32FC1``; ``depth_scale_m`` is metres per pixel unit (0.001 or
+    1.0), so ``calibration.depth_to_points(rec.pixels, K, depth_scale_m=rec.depth_scale_m)`` needs no
+    conversion. ``depth_m`` (H, W) float32 metres is computed on first access (about 0.5 ms for 640x480)
+    and cached. Invalid pixels keep their recorded value, 0 or NaN: treat NaN and values <= 0 as invalid.
+    ``encoding`` is the recorded encoding.
     """
 
     topic: str
     log_time_ns: int
     header_stamp_ns: int
     frame_id: str
-    depth_m: F32
+    pixels: NDArray[np.generic]
     encoding: str
+    depth_scale_m: float = 1.0
+
+    @cached_property
+    def depth_m(self) -> F32:
+        """(H, W) float32 metres (a new array; cached)."""
+        if self.depth_scale_m == 1.0:
+            return np.array(self.pixels, dtype=np.float32)
+        return np.multiply(self.pixels, np.float32(self.depth_scale_m), dtype=np.float32)
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ names (``K`` vs ``k``, ``nsec`` vs ``nanosec``). The functions here accept all o
 
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 import numpy as np
@@ -57,9 +58,12 @@ def _field(msg: Any, *names: str) -> Any:
 
 def stamp_ns(stamp: Any) -> int:
     """A ROS time (``sec`` + ``nanosec``/``nsec``) as int nanoseconds."""
-    sec = int(_field(stamp, "sec", "secs"))
-    nsec = int(_field(stamp, "nanosec", "nsec", "nsecs"))
-    return sec * 1_000_000_000 + nsec
+    try:
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    except AttributeError:
+        sec = int(_field(stamp, "sec", "secs"))
+        nsec = int(_field(stamp, "nanosec", "nsec", "nsecs"))
+        return sec * 1_000_000_000 + nsec
 
 
 def _bytes(data: Any) -> np.ndarray:
@@ -102,17 +106,17 @@ def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
     else:
         rows = np.lib.stride_tricks.as_strided(buf, shape=(h, row), strides=(step, 1))
         pixels = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
-    # one pass to float32 metres (a copy: the record owns its array); invalid pixels stay as recorded:
-    # 0 in 16UC1, 0/NaN in 32FC1 (consumers treat NaN, 0 and negative depths as invalid)
-    to_m = np.float32(scale)
-    depth = np.multiply(pixels, to_m, dtype=np.float32) if scale != 1.0 else pixels.astype(np.float32)
+    if not pixels.dtype.isnative:
+        pixels = pixels.astype(pixels.dtype.newbyteorder("="))
+    pixels.flags.writeable = False
     return DepthImage(
         topic=topic,
         log_time_ns=log_time_ns,
         header_stamp_ns=stamp_ns(msg.header.stamp),
         frame_id=str(msg.header.frame_id),
-        depth_m=depth,
+        pixels=pixels,
         encoding=enc,
+        depth_scale_m=scale,
     )
 
 
@@ -193,13 +197,58 @@ def decode_wrench(msg: Any, msgtype: str, *, topic: str, log_time_ns: int) -> Wr
             force=_vec(msg.force),
             torque=_vec(msg.torque),
         )
+    f, t = msg.wrench.force, msg.wrench.torque
+    ft = np.array(((f.x, f.y, f.z), (t.x, t.y, t.z)), dtype=np.float64)  # one allocation per sample
     return WrenchStamped(
         topic=topic,
         log_time_ns=log_time_ns,
         header_stamp_ns=stamp_ns(msg.header.stamp),
         frame_id=str(msg.header.frame_id),
-        force=_vec(msg.wrench.force),
-        torque=_vec(msg.wrench.torque),
+        force=ft[0],
+        torque=ft[1],
+    )
+
+
+_U32 = struct.Struct("<I")
+_TIME2 = struct.Struct("<iI")
+_HDR1 = struct.Struct("<III")
+_SIX = struct.Struct("<6d")
+
+
+def fast_wrench_stamped(data: bytes, *, ros2: bool, topic: str, log_time_ns: int) -> WrenchStamped | None:
+    """Decode a serialized ``geometry_msgs/WrenchStamped`` without building message objects.
+
+    ``data``: little-endian ROS 2 CDR (``ros2``) or ROS 1 bytes. Returns None when the bytes do not have
+    exactly the expected layout (big-endian CDR, wrong length ...): the caller then uses the generic decoder,
+    which reports the precise problem. Tested to agree with rosbags on both encodings.
+    """
+    try:
+        if ros2:
+            if data[:2] != b"\x00\x01":
+                return None
+            sec, nsec = _TIME2.unpack_from(data, 4)
+            (n,) = _U32.unpack_from(data, 12)
+            end = 16 + n
+            frame = data[16 : end - 1]
+            off = 4 + ((end - 4 + 7) & ~7)  # 8-byte alignment relative to the payload
+        else:
+            _seq, sec, nsec = _HDR1.unpack_from(data, 0)
+            (n,) = _U32.unpack_from(data, 12)
+            end = 16 + n
+            frame = data[16:end]
+            off = end
+        if len(data) != off + 48:
+            return None
+        ft = np.array(_SIX.unpack_from(data, off), dtype=np.float64).reshape(2, 3)
+    except (struct.error, ValueError):
+        return None
+    return WrenchStamped(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=sec * 1_000_000_000 + nsec,
+        frame_id=bytes(frame).decode(errors="replace"),
+        force=ft[0],
+        torque=ft[1],
     )
 
 
@@ -232,16 +281,16 @@ def to_records(msg: Any, msgtype: str, *, topic: str, log_time_ns: int) -> list[
     Raises :class:`LogReadError` naming the topic for an unsupported type or malformed content.
     """
     try:
+        if msgtype in WRENCH_TYPES:  # the most frequent first
+            return [decode_wrench(msg, msgtype, topic=topic, log_time_ns=log_time_ns)]
         if msgtype == IMAGE:
             return [decode_depth(msg, topic=topic, log_time_ns=log_time_ns)]
         if msgtype == CAMERA_INFO:
             return [decode_camera_info(msg, topic=topic, log_time_ns=log_time_ns)]
-        if msgtype == POINT_CLOUD2:
-            return [decode_point_cloud(msg, topic=topic, log_time_ns=log_time_ns)]
-        if msgtype in WRENCH_TYPES:
-            return [decode_wrench(msg, msgtype, topic=topic, log_time_ns=log_time_ns)]
         if msgtype in TF_TYPES:
             return list(decode_tf(msg, topic=topic, log_time_ns=log_time_ns))
+        if msgtype == POINT_CLOUD2:
+            return [decode_point_cloud(msg, topic=topic, log_time_ns=log_time_ns)]
     except (AttributeError, ValueError, TypeError) as exc:
         raise LogReadError(f"topic {topic}: malformed {msgtype} message: {exc}") from exc
     raise LogReadError(

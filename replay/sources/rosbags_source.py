@@ -11,9 +11,9 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from replay.errors import LogReadError, ReplayError
-from replay.records import RawMessage
+from replay.records import RawMessage, Record
 from replay.sources.base import LogSource, TopicInfo, as_log_error, one_line, wrap_errors
-from replay.sources.decode import normalize_type
+from replay.sources.decode import WRENCH_STAMPED, fast_wrench_stamped, normalize_type, to_records
 
 
 def _qos_mismatch(reader: AnyReader) -> bool:
@@ -137,6 +137,42 @@ class RosbagsSource(LogSource):
                 return
             conn, t_ns, data = item
             yield RawMessage(topic=conn.topic, msgtype=normalize_type(conn.msgtype), log_time_ns=int(t_ns), data=data)
+
+    def _records(self, names: list[str], start_ns: int | None, stop_ns: int | None) -> Iterator[Record]:
+        # the hot path of replay: no RawMessage per message, types normalised once per connection
+        conns = [c for name in names for c in self._conns.get(name, [])]
+        if not conns:
+            return
+        types = {(id(c.owner), c.id): normalize_type(c.msgtype) for c in conns}
+        deserialize = self._reader.deserialize
+        ros2 = self.format != "ros1"
+        it = self._reader.messages(connections=conns, start=start_ns, stop=stop_ns)
+        while True:
+            try:
+                item = next(it, None)
+            except ReplayError:
+                raise
+            except Exception as exc:
+                raise as_log_error(self.path, "cannot read messages", exc) from exc
+            if item is None:
+                return
+            conn, t_ns, data = item
+            msgtype = types[(id(conn.owner), conn.id)]
+            if msgtype == WRENCH_STAMPED:  # the high-rate stream: decoded straight from the bytes
+                rec = fast_wrench_stamped(data, ros2=ros2, topic=conn.topic, log_time_ns=int(t_ns))
+                if rec is not None:
+                    yield rec
+                    continue
+            try:
+                msg = deserialize(data, conn.msgtype)
+            except Exception as exc:  # rosbags raises several unrelated types for bad payloads
+                raise LogReadError(
+                    f"{self.path}: topic {conn.topic}: cannot decode {msgtype} at log time {t_ns}: {one_line(exc)}"
+                ) from exc
+            try:
+                yield from to_records(msg, msgtype, topic=conn.topic, log_time_ns=int(t_ns))
+            except LogReadError as exc:
+                raise LogReadError(f"{self.path}: {exc}") from exc
 
     def decode(self, raw: RawMessage) -> Any:
         conn = self._conns[raw.topic][0]

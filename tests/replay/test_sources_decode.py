@@ -40,6 +40,12 @@ def test_depth_16uc1_any_endianness_and_step(big: bool, pad: int) -> None:
     mm = np.arange(12, dtype=np.uint16).reshape(3, 4) * 100 + 1
     rec = decode_depth(image(mm, "16UC1", big=big, pad=pad), topic="/d", log_time_ns=7)
     np.testing.assert_allclose(rec.depth_m, mm / 1000.0, rtol=1e-6)
+    # the recorded pixels, native byte order, read-only, with their scale
+    assert rec.pixels.dtype == np.dtype("=u2")
+    np.testing.assert_array_equal(rec.pixels, mm)
+    assert rec.depth_scale_m == 0.001
+    assert not rec.pixels.flags.writeable
+    assert rec.depth_m is rec.depth_m  # converted once
     assert rec.header_stamp_ns == 12 * 10**9 + 345
     assert rec.log_time_ns == 7
     assert rec.depth_m.dtype == np.float32
@@ -49,6 +55,8 @@ def test_depth_32fc1_and_mono16() -> None:
     m = np.array([[0.5, np.nan], [0.0, 2.25]], dtype=np.float32)
     rec = decode_depth(image(m, "32FC1", pad=4), topic="/d", log_time_ns=0)
     np.testing.assert_array_equal(rec.depth_m, m)  # NaN and 0 stay as recorded: both invalid
+    assert rec.depth_scale_m == 1.0
+    assert rec.pixels.dtype == np.float32
     rec16 = decode_depth(image(np.array([[1000]], np.uint16), "mono16"), topic="/d", log_time_ns=0)
     assert rec16.depth_m[0, 0] == pytest.approx(1.0)
 
@@ -152,3 +160,38 @@ def test_tf_frames_lose_leading_slash_and_static_flag() -> None:
 def test_normalize_type() -> None:
     assert normalize_type("sensor_msgs/Image") == "sensor_msgs/msg/Image"
     assert normalize_type("sensor_msgs/msg/Image") == "sensor_msgs/msg/Image"
+
+
+@pytest.mark.parametrize("ros_version", [1, 2])
+def test_fast_wrench_decoder_agrees_with_rosbags(ros_version: int) -> None:
+    from replay.sinks.rosmsg import build_message, typestore
+    from replay.sources.decode import decode_wrench, fast_wrench_stamped
+
+    ts = typestore(ros_version)
+    typ = "geometry_msgs/msg/WrenchStamped"
+    rng = np.random.default_rng(ros_version)
+    for n in range(12):  # frame_id lengths 0..11 exercise every alignment
+        f, t = rng.normal(size=3), rng.normal(size=3)
+        data = {
+            "header": {"stamp": {"sec": 1_700_000_000 + n, "nanosec": 999_999_999 - n}, "frame_id": "s" * n},
+            "wrench": {
+                "force": dict(zip("xyz", f.tolist(), strict=True)),
+                "torque": dict(zip("xyz", t.tolist(), strict=True)),
+            },
+        }
+        msg = build_message(ts, typ, data)
+        raw = bytes(ts.serialize_cdr(msg, typ) if ros_version == 2 else ts.serialize_ros1(msg, typ))
+        fast = fast_wrench_stamped(raw, ros2=ros_version == 2, topic="/w", log_time_ns=5)
+        ref = decode_wrench(
+            ts.deserialize_cdr(raw, typ) if ros_version == 2 else ts.deserialize_ros1(raw, typ),
+            typ,
+            topic="/w",
+            log_time_ns=5,
+        )
+        assert fast is not None
+        assert (fast.header_stamp_ns, fast.frame_id) == (ref.header_stamp_ns, ref.frame_id)
+        np.testing.assert_array_equal(fast.force, ref.force)
+        np.testing.assert_array_equal(fast.torque, ref.torque)
+        # anything but the exact layout is left to the generic decoder
+        assert fast_wrench_stamped(raw[:-1], ros2=ros_version == 2, topic="/w", log_time_ns=5) is None
+        assert fast_wrench_stamped(raw + b"\0" * 8, ros2=ros_version == 2, topic="/w", log_time_ns=5) is None
