@@ -287,3 +287,57 @@ def test_truncated_mcap_message(make_session: MakeSession, tmp_path: Path) -> No
     cut.write_bytes(s.path.read_bytes()[:-100])
     with pytest.raises(LogReadError, match=r"cut\.mcap: truncated or unfinished MCAP file"):
         open_log(cut)
+
+
+def _copy_without_index(src: Path, dst: Path) -> None:
+    """Re-write an MCAP with no chunk index, no statistics and no summary (as a crashed recorder's salvage)."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    with src.open("rb") as fi, dst.open("wb") as fo:
+        r = make_reader(fi)
+        w = Writer(
+            fo,
+            compression=CompressionType.NONE,
+            index_types=IndexType.NONE,
+            use_chunking=False,
+            use_statistics=False,
+            use_summary_offsets=False,
+            repeat_channels=False,
+            repeat_schemas=False,
+        )
+        w.start(profile=r.get_header().profile, library="test")
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        for schema, ch, m in r.iter_messages():
+            if schema is not None and schema.id not in sids:
+                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.id not in cids:
+                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids.get(ch.schema_id, 0))
+            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time)
+        w.finish()
+
+
+def test_mcap_without_summary_reads_linearly(make_session: MakeSession, tmp_path: Path) -> None:
+    s = make_session("mcap_ros2")
+    bare = tmp_path / "noindex.mcap"
+    _copy_without_index(s.path, bare)
+    with open_log(bare) as log:
+        assert {t.name: t.count for t in log.topics} == s.counts
+        assert log.start_ns == T0
+        depth = list(log.messages([DEPTH_TOPIC]))
+    assert [d.header_stamp_ns for d in depth] == s.depth_stamp_ns
+
+
+def test_annotating_an_mcap_without_summary(make_session: MakeSession, tmp_path: Path) -> None:
+    from replay.sinks import McapAnnotator
+
+    s = make_session("mcap_ros2")
+    bare = tmp_path / "noindex.mcap"
+    _copy_without_index(s.path, bare)
+    out = tmp_path / "annotated.mcap"
+    with McapAnnotator(bare, out) as ann:
+        pass  # no estimates: a pure copy, channels registered as they are met
+    assert ann.copied == sum(s.counts.values())
+    with open_log(out) as log:
+        assert {t.name: t.count for t in log.topics if not t.name.startswith("/virdo_est")} == s.counts
