@@ -127,3 +127,49 @@ def test_nonlinear_cantilever_matches_the_elastica() -> None:
     np.testing.assert_allclose(sol.reaction_N, [0.0, 0.0, -P], atol=1e-6 * P)
     linear = model.solve_nodes(ids, [0.0, 0.0, P]).surface_displacement_m[tip, 2].mean() / Ln
     assert linear == pytest.approx(1 / 3, rel=0.01)
+
+
+def _quadratic_field(x: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """u(x) (N, 3) = A x + quadratic terms: exactly representable by P2 elements."""
+    quad = np.stack([x[:, 0] ** 2, x[:, 1] ** 2, x[:, 2] ** 2, x[:, 0] * x[:, 1], x[:, 1] * x[:, 2]], axis=1)
+    return x @ coef[:3] + quad @ coef[3:]
+
+
+def test_stiffness_energy_matches_closed_form_and_scikit_fem() -> None:
+    from skfem import Basis, ElementTetP2, ElementVector, MeshTet, asm
+    from skfem.models.elasticity import linear_elasticity
+
+    tool = cantilever_strip(
+        length_m=0.03,
+        width_m=0.01,
+        thickness_m=0.004,
+        material=Material("m", 1e9, 0.3, 1000.0),
+        mesh=MeshConfig(size_m=0.004),
+    )
+    model = ElasticModel(tool)
+    lam, mu = lame(tool.material)
+    rng = np.random.default_rng(3)
+    # constant strain: energy = V (λ tr(ε)² + 2μ ε:ε)
+    A = rng.normal(size=(3, 3)) * 1e-3
+    eps = (A + A.T) / 2
+    u = (model.mesh.nodes @ A.T).ravel()
+    volume = 0.03 * 0.01 * 0.004
+    assert u @ (model.K @ u) == pytest.approx(
+        volume * (lam * np.trace(eps) ** 2 + 2 * mu * np.sum(eps * eps)), rel=1e-9
+    )
+    # quadratic fields: same energy as scikit-fem's P2 assembly on the same tets
+    mesh = MeshTet(tool.tet_mesh.nodes.T.copy(), tool.tet_mesh.tets.T.copy())
+    basis = Basis(mesh, ElementVector(ElementTetP2()), intorder=2)
+    K_ref = asm(linear_elasticity(lam, mu), basis)
+    comp = np.empty(basis.N, dtype=int)
+    comp[basis.nodal_dofs.T.ravel()] = np.tile([0, 1, 2], mesh.p.shape[1])
+    comp[basis.edge_dofs.T.ravel()] = np.tile([0, 1, 2], basis.edge_dofs.shape[1])
+    for _ in range(3):
+        coef = rng.normal(size=(8, 3)) * 1e-2
+        mine = _quadratic_field(model.mesh.nodes, coef).ravel()
+        ref = _quadratic_field(basis.doflocs.T, coef)[np.arange(basis.N), comp]
+        assert mine @ (model.K @ mine) == pytest.approx(ref @ (K_ref @ ref), rel=1e-9)
+    # rigid motions carry no energy
+    omega = rng.normal(size=3)
+    rigid = (np.cross(omega, model.mesh.nodes) + rng.normal(size=3)).ravel()
+    assert abs(rigid @ (model.K @ rigid)) < 1e-9 * (u @ (model.K @ u)) / np.sum(A * A) * np.sum(omega * omega)

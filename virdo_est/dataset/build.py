@@ -557,9 +557,12 @@ def make_dataset(
                         progress(done, total)
                 if finished:
                     break
-                for f in futures:  # surface a worker's error at once
-                    if f.done() and f.exception() is not None:
-                        raise f.exception()  # type: ignore[misc]
+                for f in futures:  # surface a worker's error at once, dropping the work not yet started
+                    exc = f.exception() if f.done() else None
+                    if exc is not None:
+                        for g in futures:
+                            g.cancel()
+                        raise exc
                 _sleep(0.2)
             records = [r for f in futures for r in f.result()]
     records.sort(key=lambda r: ([j.name for j in jobs].index(r["object"]), r["bc"]))

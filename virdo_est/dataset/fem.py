@@ -46,6 +46,8 @@ from virdo_est.errors import DatasetError
 
 EQUILIBRIUM_RTOL = 1e-6
 """Relative tolerance of the reaction–load balance checked on every solve."""
+REFINE_RTOL = 1e-7
+"""A back-substitution whose relative residual exceeds this gets one step of iterative refinement."""
 
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 _QA, _QB = 0.5854101966249685, 0.1381966011250105
@@ -100,12 +102,19 @@ def p2_mesh(nodes: NDArray[np.float64], tets: NDArray[np.int64]) -> P2Mesh:
 
 
 def _element_stiffness(mesh: P2Mesh, lam: float, mu: float) -> NDArray[np.float64]:
-    """Linear-elastic element matrices (M, 30, 30), local DOF = 3·node + component."""
+    """Linear-elastic element matrices (M, 30, 30), local DOF = 3·node + component.
+
+    K_(ia)(jb) = Σ_q w_q [λ ∂_a N_i ∂_b N_j + μ (δ_ab ∇N_i·∇N_j + ∂_b N_i ∂_a N_j)], computed as one batched
+    matrix product A = Gᵀ W G (the (ia)(jb) table) and its transposes.
+    """
     G, w = mesh.grads, mesh.weights
-    GG = np.einsum("eq,eqiB,eqjB->eij", w, G, G)
-    Ke = mu * GG[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
-    Ke = Ke + lam * np.einsum("eq,eqia,eqjb->eiajb", w, G, G) + mu * np.einsum("eq,eqib,eqja->eiajb", w, G, G)
-    return Ke.reshape(-1, 30, 30)
+    m = G.shape[0]
+    Gw = (G * np.sqrt(w)[:, :, None, None]).transpose(0, 2, 3, 1).reshape(m, 30, 4)  # rows (i, a), cols q
+    A = np.matmul(Gw, Gw.transpose(0, 2, 1)).reshape(m, 10, 3, 10, 3)  # Σ_q w ∂_a N_i ∂_b N_j
+    GG = np.einsum("eiaja->eij", A)  # ∇N_i·∇N_j
+    Ke = lam * A + mu * A.transpose(0, 1, 4, 3, 2)
+    Ke += mu * GG[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
+    return Ke.reshape(m, 30, 30)
 
 
 def _element_dofs(mesh: P2Mesh) -> NDArray[np.int64]:
@@ -113,13 +122,20 @@ def _element_dofs(mesh: P2Mesh) -> NDArray[np.int64]:
 
 
 def _assemble(mesh: P2Mesh, Ke: NDArray[np.float64]) -> sp.csr_matrix:
-    dofs = _element_dofs(mesh)
-    n = 3 * mesh.nodes.shape[0]
-    rows = np.repeat(dofs, 30, axis=1).ravel()
-    cols = np.tile(dofs, (1, 30)).ravel()
-    K = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(n, n)).tocsr()
-    K.sum_duplicates()
-    return K
+    """Sum element matrices (M, 30, 30) into the global CSR stiffness, block-wise (3×3 per node pair)."""
+    n_nodes = mesh.nodes.shape[0]
+    el = mesh.elements
+    rows = np.repeat(el, 10, axis=1).ravel()  # node pairs (i, j) of every element, i-major
+    cols = np.tile(el, (1, 10)).ravel()
+    keys, inverse = np.unique(rows * n_nodes + cols, return_inverse=True)
+    blocks = Ke.reshape(-1, 10, 3, 10, 3).transpose(0, 1, 3, 2, 4).reshape(-1, 9)
+    summed = np.empty((keys.size, 9))
+    for k in range(9):
+        summed[:, k] = np.bincount(inverse.ravel(), weights=blocks[:, k], minlength=keys.size)
+    brow = keys // n_nodes
+    indptr = np.searchsorted(brow, np.arange(n_nodes + 1))
+    K = sp.bsr_matrix((summed.reshape(-1, 3, 3), keys % n_nodes, indptr), shape=(3 * n_nodes, 3 * n_nodes))
+    return K.tocsr()
 
 
 def _factorise(A: sp.spmatrix) -> spla.SuperLU:
@@ -262,7 +278,7 @@ class ElasticModel:
         u = self._lu.solve(f_free)
         r = f_free - self._Kff @ u
         scale = np.linalg.norm(f_free, axis=0)
-        if np.any(np.linalg.norm(r, axis=0) > 1e-12 * np.maximum(scale, 1e-300)):
+        if np.any(np.linalg.norm(r, axis=0) > REFINE_RTOL * np.maximum(scale, 1e-300)):
             u = u + self._lu.solve(r)  # one step of iterative refinement
         return np.asarray(u)
 
