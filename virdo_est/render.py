@@ -409,26 +409,27 @@ def apply_depth_noise(
             f"depth image shape {z.shape} does not match the intrinsics ({intrinsics.height}, {intrinsics.width})"
         )
     valid = np.isfinite(z)
-    z64 = np.where(valid, z, 0.0).astype(np.float64)
-    sigma = z64 * z64 * (cfg.subpixel_px / (intrinsics.fx * cfg.baseline_m))
-    noisy = z64 + sigma * rng.standard_normal(z.shape)
+    f32 = np.float32
+    z0 = np.where(valid, z, f32(0.0))
+    noisy = z0 + (z0 * z0) * f32(cfg.subpixel_px / (intrinsics.fx * cfg.baseline_m)) * rng.standard_normal(
+        z.shape, dtype=np.float32
+    )
 
     # survival probability = product over the independent dropout causes; one uniform draw per pixel
     cos = result.cos_incidence
-    keep_p = np.ones(z.shape, dtype=np.float64)
-    grazing = cos < np.cos(np.deg2rad(cfg.grazing_start_deg))
+    keep_p = np.full(z.shape, f32(1.0 - cfg.speckle), dtype=np.float32)
+    grazing = valid & (cos < np.cos(np.deg2rad(cfg.grazing_start_deg)))
     if grazing.any():
         # dropout probability: 0 below grazing_start_deg, 1 beyond grazing_end_deg, linear in the angle
-        ang = np.rad2deg(np.arccos(np.clip(cos[grazing].astype(np.float64), 0.0, 1.0)))
-        keep_p[grazing] = 1.0 - np.clip(
-            (ang - cfg.grazing_start_deg) / (cfg.grazing_end_deg - cfg.grazing_start_deg), 0.0, 1.0
+        ang = np.rad2deg(np.arccos(np.clip(cos[grazing], f32(0.0), f32(1.0))))
+        keep_p[grazing] *= f32(1.0) - np.clip(
+            (ang - f32(cfg.grazing_start_deg)) / f32(cfg.grazing_end_deg - cfg.grazing_start_deg), f32(0.0), f32(1.0)
         )
     if cfg.edge_dropout > 0.0:
-        keep_p[_discontinuity_edges(z, cfg.edge_jump_m)] *= 1.0 - cfg.edge_dropout
-    keep_p *= 1.0 - cfg.speckle
-    drop = rng.random(z.shape) >= keep_p
-    keep = valid & ~drop & (noisy >= cfg.min_depth_m) & (noisy <= cfg.max_depth_m)
-    return np.where(keep, noisy, np.nan).astype(np.float32)
+        keep_p[_discontinuity_edges(z, cfg.edge_jump_m)] *= f32(1.0 - cfg.edge_dropout)
+    drop = rng.random(z.shape, dtype=np.float32) >= keep_p
+    keep = valid & ~drop & (noisy >= f32(cfg.min_depth_m)) & (noisy <= f32(cfg.max_depth_m))
+    return np.where(keep, noisy, f32(np.nan)).astype(np.float32, copy=False)
 
 
 def back_project(
