@@ -77,9 +77,7 @@ class FrameAligner:
         if time_source not in ("header", "log"):
             raise ReplayError(f"time source {time_source!r} is not 'header' or 'log'")
         if tolerance_ns < 0 or max_latency_ns < 0:
-            raise ReplayError(
-                f"tolerance_ns ({tolerance_ns}) and max_latency_ns ({max_latency_ns}) must be >= 0"
-            )
+            raise ReplayError(f"tolerance_ns ({tolerance_ns}) and max_latency_ns ({max_latency_ns}) must be >= 0")
         self.source = source
         self.selection = selection
         self.time_source = time_source
@@ -186,9 +184,7 @@ class FrameAligner:
                 yield frame
         stats.tf_after_last_frame = len(tf_buf)
 
-    def _wrench_at(
-        self, s: int, d: DepthImage, w_t: list[int], w_rec: list[WrenchStamped]
-    ) -> WrenchStamped | None:
+    def _wrench_at(self, s: int, d: DepthImage, w_t: list[int], w_rec: list[WrenchStamped]) -> WrenchStamped | None:
         tol = self.tolerance_ns
         i = bisect.bisect_left(w_t, s)
         before = i - 1 if i - 1 >= 0 and s - w_t[i - 1] <= tol else None

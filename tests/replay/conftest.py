@@ -185,8 +185,7 @@ def _messages(
                     "height": 1,
                     "width": 4,
                     "fields": [
-                        {"name": n, "offset": o, "datatype": 7, "count": 1}
-                        for n, o in (("z", 0), ("x", 4), ("y", 8))
+                        {"name": n, "offset": o, "datatype": 7, "count": 1} for n, o in (("z", 0), ("x", 4), ("y", 8))
                     ],
                     "is_bigendian": False,
                     "point_step": 16,

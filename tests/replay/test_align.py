@@ -160,9 +160,7 @@ def test_out_of_order_depth_dropped_and_late_wrench_counted() -> None:
         _depth(170 * ms, 170 * ms),
     ]
     recs += [_wrench(t * ms, t * ms, float(t)) for t in range(0, 301, 10)]
-    recs.append(
-        _wrench(200 * ms + 1, 50 * ms, -1.0)
-    )  # arrives after frame 170 ms was emitted, stamp far older
+    recs.append(_wrench(200 * ms + 1, 50 * ms, -1.0))  # arrives after frame 170 ms was emitted, stamp far older
     src = ListSource(recs)
     al = frames(src, _select(src), tolerance_ns=15 * ms)
     out = list(al)

@@ -83,9 +83,7 @@ def decode_all(path: Path) -> dict[str, int]:
 
 def test_every_fixture_is_listed(shared_fixtures: Path) -> None:
     found = {
-        str(p.relative_to(shared_fixtures))
-        for p in shared_fixtures.rglob("*")
-        if p.suffix in (".mcap", ".db3", ".bag")
+        str(p.relative_to(shared_fixtures)) for p in shared_fixtures.rglob("*") if p.suffix in (".mcap", ".db3", ".bag")
     }
     found |= {str(p.parent.relative_to(shared_fixtures)) for p in shared_fixtures.rglob("metadata.yaml")}
     split = {f"rosbag2/wbag_split_mcap/wbag_{i}.mcap" for i in range(5)}
