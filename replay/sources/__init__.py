@@ -20,12 +20,27 @@ import os
 from pathlib import Path
 
 from replay.errors import LogReadError
+from replay.records import CameraInfo, DepthImage, Frame, PointCloud, RawMessage, TransformStamped, WrenchStamped
 from replay.sources.base import LogSource, TopicInfo, one_line
 from replay.sources.decode import SUPPORTED_TYPES, normalize_type
 from replay.sources.mcap_source import McapSource
 from replay.sources.rosbags_source import RosbagsSource
 
-__all__ = ["SUPPORTED_TYPES", "LogSource", "TopicInfo", "detect_format", "normalize_type", "open_log"]
+__all__ = [
+    "SUPPORTED_TYPES",
+    "CameraInfo",
+    "DepthImage",
+    "Frame",
+    "LogSource",
+    "PointCloud",
+    "RawMessage",
+    "TopicInfo",
+    "TransformStamped",
+    "WrenchStamped",
+    "detect_format",
+    "normalize_type",
+    "open_log",
+]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 BAG_MAGIC = b"#ROSBAG V2.0\n"
