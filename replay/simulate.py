@@ -16,8 +16,9 @@ The scene (world frame: z up, metres; the table top is the plane z = 0):
   load *stations* (surface patches), each solved once for unit forces; at any time the load is split
   linearly between the two neighbouring stations, which is itself an exact linear FEM load case, so every
   frame's shape is exact for the load it reports (no approximation beyond linear elasticity). The
-  pushing object itself is not rendered (nothing but the tool, gripper and table is in the depth images). The tool's
-  own weight is not applied to the FEM (the nominal shape is unsagged), but it is in the F/T reading.
+  pushing object itself is not rendered (only the tool, the gripper and the table are in the depth
+  images). The tool's own weight is not applied to the FEM (the nominal shape is unsagged), but it is in
+  the F/T reading.
 * A depth camera is static in the world (``camera_link`` and ``camera_depth_optical_frame``, REP-103,
   optical z forward). Depth 640 × 480 at 30 Hz, rendered with open3d raycasting (:mod:`virdo_est.render`)
   with the table and the gripper (whose upper finger occludes part of the handle) in the scene, then
@@ -29,6 +30,10 @@ The scene (world frame: z up, metres; the table top is the plane z = 0):
   origin; weight = mass × g at the centre of mass (mass = density × volume of the tet mesh; the gripper is
   massless). After removing bias and weight, the force part is ``f_contact`` and ``u = -R_tool_sensor @
   f_contact`` is the fixture reaction of the FEM.
+* Optionally (``RigConfig.ft_calibration_poses``), before the first depth frame the unloaded wrist turns
+  the sensor about its origin through up to 8 orientations, each held still (1 s by default), then comes
+  home: F/T and TF are recorded through it (no depth), so ``virdo-est calibrate ft`` can separate the
+  bias from the payload.
 
 Log times are the header stamps plus a small fixed latency per sensor (depth 8 ms, F/T 1 ms, TF 0.5 ms),
 so ``log_time_ns != header_stamp_ns`` on purpose. Options for robustness tests: depth encoding, topic-name
@@ -76,6 +81,8 @@ fem_reaction_moment_sensor_Nm  (N, 3)           FEM fixture reaction moment abou
 station_points_m               (K, 3)           load-station patch centroids (nominal), tool frame
 ft_time_ns, ft_wrench          (M,), (M, 6)     every F/T sample's true time and the noiseless wrench
                                                 (bias + weight + contact), sensor frame
+ft_calibration_holds_ns        (P, 2) int64     [start, end) of each held calibration orientation (P may be 0)
+ft_calibration_R_sensorhome_sensor (P, 3, 3)    each held sensor orientation relative to its home pose
 ft_bias_force_N / _torque_Nm   (3,)             F/T bias, sensor frame
 ft_noise_force_N / _torque_Nm  ()               F/T noise sigma
 mass_kg, com_m, com_sensor_m   (), (3,), (3,)   tool mass and centre of mass (tool frame, sensor frame)
