@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("replay.commands.dataset", "Build or show a finite-element dataset of deformed tools."),
     "train": ("replay.commands.train", "Train a VIRDO model on a dataset (both stages)."),
     "evaluate": ("replay.commands.evaluate", "Table I metrics of a model on a dataset split."),
-    "simulate": ("replay.commands.simulate", "Write a synthetic recorded session (depth + F/T + TF) with ground truth."),
+    "simulate": ("replay.commands.simulate", "Write a synthetic session (depth + F/T + TF) with ground truth."),
     "inspect": ("replay.commands.inspect", "Topics, types, rates and what replay would use, for a log."),
     "calibrate": ("replay.commands.calibrate", "F/T bias and payload, hand-eye, object pose calibration."),
     "replay": ("replay.commands.replay", "Estimate shapes over a recorded log; write .rrd, annotated .mcap, report."),

@@ -1,0 +1,636 @@
+# ruff: noqa: N815  (unit suffixes such as _N, _m are part of the documented field names)
+"""The session pipeline: read → align → calibrate/crop → estimate → write, over one recorded log.
+
+:func:`replay_log` is the library function behind ``virdo-est replay`` (and ``virdo-est demo``). It streams the
+log twice at most: the first pass estimates every frame (keeping only small per-frame results: the cropped cloud
+and the estimate), an optional offline RTS pass smooths the latent codes and recomputes the shapes, and the
+second pass writes the outputs (the annotated MCAP copies every input message through, so it reads the input
+again anyway; the Rerun file gets the depth images from that pass too, so no image is ever held in memory
+beyond the aligner's window).
+
+Frames (docs/interfaces.md): the object frame is the model's object frame in metres (the built-in tool's
+mesh frame, or the user's mesh frame), named ``object_frame`` in TF; the camera cloud is moved into it with TF
+at each frame's stamp. The F/T reading is compensated (calibration file ``[ft]``, or ``tare="auto"``: the mean
+over the first static stretch) into the contact wrench in the sensor frame, and the model's force input is the
+fixture reaction ``u = -R_object_sensor @ f_contact``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calibration import (
+    CalibrationError,
+    CalibrationFile,
+    CropBox,
+    CropSection,
+    FTCalibration,
+    StaticSegmentConfig,
+    tare,
+)
+from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
+from replay.errors import ReplayError
+from replay.records import Frame
+from replay.topics import TopicOverrides
+
+F64 = NDArray[np.float64]
+F32 = NDArray[np.float32]
+
+SmoothMode = Literal["none", "rts"]
+TareMode = Literal["auto", "off"]
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What ``virdo-est replay`` was asked to do; every field has a default that works on simulated sessions."""
+
+    model: str = "default"
+    """A model file path, or ``default`` for the model shipped in the package."""
+    calib: Path | None = None
+    """A calibration TOML (``[camera]``, ``[extrinsics]``, ``[ft]``, ``[crop]``, ``[object]``); None: none."""
+    object_name: str | None = None
+    """Which of the model's objects is held; None: the model's only object, or the one named in the log's
+    ground-truth sidecar or calibration file."""
+    object_frame: str | None = None
+    """TF frame of the model's object coordinates; None: from the calibration file's ``[object]``, else
+    ``tool``."""
+    tare: TareMode = "auto"
+    """With no ``[ft]`` calibration: ``auto`` subtracts the mean wrench of the first unloaded static stretch;
+    ``off`` uses the raw reading (only right for a pre-compensated wrench topic)."""
+    smooth: SmoothMode = "none"
+    """``rts``: an offline Rauch–Tung–Striebel pass over the latent codes, shapes recomputed from them."""
+    time_source: Literal["header", "log"] = "header"
+    """Align streams on header stamps or on log times."""
+    topics: TopicOverrides = field(default_factory=TopicOverrides)
+    """Topic overrides (None fields: discovered by message type)."""
+    rrd: Path | None = None
+    """Rerun output (.rrd)."""
+    mcap: Path | None = None
+    """Annotated log output (.mcap, or .bag for ROS 1 input)."""
+    json_report: Path | None = None
+    """JSON report output."""
+    png_report: Path | None = None
+    """PNG report output (deflection over time, residual, latent)."""
+    truth: Path | None = None
+    """Ground-truth sidecar (.truth.npz); None: ``LOG.truth.npz`` if it exists."""
+    use_truth: bool = True
+    """Look for the sidecar next to the log when ``truth`` is None."""
+    max_frames: int | None = None
+    """Stop after this many frames (None: all)."""
+    crop_margin_m: float = 0.03
+    """Margin around the nominal shape's bounding box of the default crop box (m); the deflection of the tool
+    must stay inside it."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+
+
+@dataclass
+class StageTimes:
+    """Wall time per pipeline stage (s)."""
+
+    read: float = 0.0
+    crop: float = 0.0
+    solve: float = 0.0
+    mesh: float = 0.0
+    smooth: float = 0.0
+    write: float = 0.0
+
+
+TARE_SEGMENTS = (
+    StaticSegmentConfig(),
+    # short sessions: a 40 ms window still averages 20+ samples of a 500 Hz-1 kHz sensor
+    StaticSegmentConfig(window_ns=40_000_000, min_duration_ns=60_000_000),
+)
+"""Static-stretch detectors tried in turn by ``--tare auto`` (the default first, then a short-session one)."""
+
+
+def _tare(stamps: NDArray[np.int64], forces: F64, torques: F64, *, frame: str) -> FTCalibration:
+    """The bias of the first static stretch, with the detectors of :data:`TARE_SEGMENTS` tried in turn."""
+    last: CalibrationError | None = None
+    for cfg in TARE_SEGMENTS:
+        try:
+            return tare(stamps, forces, torques, frame=frame, config=cfg)
+        except CalibrationError as exc:
+            last = exc
+    assert last is not None
+    raise last
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """The estimate of one frame and what it was made from (object frame, metres)."""
+
+    index: int
+    log_time_ns: int
+    stamp_ns: int
+    cloud_m: F32
+    force_N: F64 | None
+    contact_force_sensor_N: F64 | None
+    contact_torque_sensor_Nm: F64 | None
+    estimate: Any
+    note: str = ""
+    wrench_frame_id: str = ""
+
+
+@dataclass(frozen=True)
+class ReplayReport:
+    """The summary of one replay (``to_dict`` gives the JSON report)."""
+
+    log: str
+    frames: int
+    frames_estimated: int
+    frames_flagged: int
+    wall_s: float
+    fps: float
+    realtime_factor: float
+    duration_s: float
+    stage_s: dict[str, float]
+    align: dict[str, int]
+    object: str
+    object_frame: str
+    model: str
+    smooth: str
+    tare: str
+    topics: dict[str, Any]
+    flags: dict[str, int]
+    accuracy: dict[str, float] | None
+    outputs: dict[str, str]
+    options: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------------------
+# set-up
+# ---------------------------------------------------------------------------------------------------------
+def _resolve_object(model: Any, options: ReplayOptions, calib: CalibrationFile | None, truth: Path | None) -> str:
+    names = [o.name for o in model.objects]
+    if options.object_name is not None:
+        if options.object_name not in names:
+            raise ReplayError(
+                f"--object {options.object_name!r}: the model knows {', '.join(names)}"
+            )
+        return options.object_name
+    if calib is not None and calib.object is not None and calib.object.name:
+        if calib.object.name not in names:
+            raise ReplayError(
+                f"{options.calib}: [object] name {calib.object.name!r} is not in the model ({', '.join(names)})"
+            )
+        return calib.object.name
+    if truth is not None:
+        with np.load(truth, allow_pickle=False) as z:
+            if "object" in z.files and str(z["object"]) in names:
+                return str(z["object"])
+    if len(names) == 1:
+        return names[0]
+    raise ReplayError(f"the model holds several objects ({', '.join(names)}): choose one with --object")
+
+
+def default_crop_box(nominal_m: F64, *, frame: str, margin_m: float) -> CropBox:
+    """The crop box around a nominal shape (V, 3), metres, object frame: its bounding box plus ``margin_m``,
+    and across the blade (y, z) room for a deflection of up to 18 % of the tool's length."""
+    lo, hi = nominal_m.min(axis=0), nominal_m.max(axis=0)
+    length = float(np.max(hi - lo))
+    pad = np.array([margin_m, margin_m + 0.18 * length, margin_m + 0.18 * length])
+    return CropBox.from_bounds(lo - pad, hi + pad, frame=frame)
+
+
+def default_exclusions(object_name: str, *, frame: str, margin_m: float = 0.01) -> tuple[CropBox, ...]:
+    """Regions of the crop box that hold the gripper, not the tool: for a built-in tool its fixture (the clamped
+    stretch of the handle) extended by ``margin_m`` along the handle; none for a user's tool (give
+    ``[[crop.exclude]]`` boxes in the calibration file)."""
+    from virdo_est.dataset.tools import BUILTIN_TOOLS
+
+    recipe = BUILTIN_TOOLS.get(object_name)
+    if recipe is None:
+        return ()
+    lo = np.asarray(recipe.fixture.lo, dtype=np.float64) - np.array([margin_m + 0.05, 0.0, 0.0])
+    hi = np.asarray(recipe.fixture.hi, dtype=np.float64) + np.array([margin_m, 0.0, 0.0])
+    return (CropBox.from_bounds(lo, hi, frame=frame),)
+
+
+def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.int64], F64, F64, str]:
+    """The first ``limit_ns`` of the wrench stream (for the tare): stamps, forces, torques, frame id."""
+    stamps: list[int] = []
+    forces: list[F64] = []
+    torques: list[F64] = []
+    frame = ""
+    start: int | None = None
+    for rec in source.messages([topic]):
+        if not hasattr(rec, "force"):
+            continue
+        start = rec.log_time_ns if start is None else start
+        if rec.log_time_ns - start > limit_ns:
+            break
+        stamps.append(rec.header_stamp_ns)
+        forces.append(rec.force)
+        torques.append(rec.torque)
+        frame = rec.frame_id or frame
+    if not stamps:
+        raise ReplayError(f"{source.path}: topic {topic} holds no wrench sample")
+    order = np.argsort(np.asarray(stamps), kind="stable")
+    return (
+        np.asarray(stamps, dtype=np.int64)[order],
+        np.asarray(forces)[order],
+        np.asarray(torques)[order],
+        frame,
+    )
+
+
+def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags: dict[str, int],
+                   times: StageTimes) -> FrameResult:
+    """Crop the object cloud and compensate the wrench of one frame, then estimate its shape."""
+
+    def flag(key: str) -> None:
+        flags[key] = flags.get(key, 0) + 1
+
+    t0 = time.perf_counter()
+    pre.add_transforms(frame.transforms)
+    note = ""
+    cloud = np.zeros((0, 3), dtype=np.float32)
+    if frame.camera_info is None:
+        raise ReplayError(
+            f"frame {frame.index}: no CameraInfo received before the depth image at log time {frame.log_time_ns}"
+        )
+    try:
+        oc = pre.object_cloud(frame.depth, frame.camera_info, stamp_ns=frame.stamp_ns)
+        if oc.empty:
+            note = f"empty crop: {oc.reason}"
+            flag("empty_crop")
+        cloud = np.asarray(oc.points_m, dtype=np.float32)
+    except CalibrationError as exc:  # TF not connected / not yet buffered at this stamp
+        note = f"no object cloud: {exc}"
+        flag("no_tf")
+    t1 = time.perf_counter()
+    times.crop += t1 - t0
+
+    force_N: F64 | None = None
+    f_c: F64 | None = None
+    t_c: F64 | None = None
+    w_frame = ""
+    if frame.wrench is None:
+        flag("no_wrench")
+    else:
+        try:
+            cw = pre.contact_wrench(frame.wrench, stamp_ns=frame.stamp_ns)
+            f_c, t_c = np.asarray(cw.force_N, dtype=np.float64), np.asarray(cw.torque_Nm, dtype=np.float64)
+            w_frame = cw.frame
+            T_obj_sensor = pre.tf.lookup(pre.config.object_frame, cw.frame, frame.stamp_ns)
+            force_N = reaction_force_in_object(f_c, T_obj_sensor)
+        except CalibrationError as exc:
+            note = note or f"wrench unusable: {exc}"
+            flag("wrench_unusable")
+    t2 = time.perf_counter()
+    times.crop += t2 - t1
+
+    est = estimator.step(cloud, force_N, frame.stamp_ns)
+    times.solve += time.perf_counter() - t2
+    return FrameResult(
+        index=frame.index,
+        log_time_ns=frame.log_time_ns,
+        stamp_ns=frame.stamp_ns,
+        cloud_m=cloud,
+        force_N=force_N,
+        contact_force_sensor_N=f_c,
+        contact_torque_sensor_Nm=t_c,
+        estimate=est,
+        note=note,
+        wrench_frame_id=w_frame,
+    )
+
+
+def _iter_frames(source: Any, selection: Any, options: ReplayOptions) -> Iterator[Frame]:
+    from replay import align
+
+    it = align.frames(source, selection, time_source=options.time_source)
+    for n, frame in enumerate(it):
+        if options.max_frames is not None and n >= options.max_frames:
+            break
+        yield frame
+    _iter_frames.stats = it.stats  # type: ignore[attr-defined]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# accuracy against a ground-truth sidecar
+# ---------------------------------------------------------------------------------------------------------
+def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scale_m: float) -> dict[str, float]:
+    """Accuracy of the estimates against the simulator's sidecar (matched by the frames' log times).
+
+    ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between the estimated
+    and the true deformed surface vertices, in the model's normalised frame (÷ ``scale_m``²);
+    ``deflection_err_m_mean``: mean over frames and true surface vertices of ‖estimated − true deflection‖ (m),
+    the estimate taken at the nominal vertex nearest each true vertex; ``tip_deflection_err_m_mean``: the same
+    at the tip vertex (m); ``tip_deflection_m_mean``: the mean true tip deflection (m), for scale. Flagged
+    frames are left out and counted in ``frames_compared``.
+    """
+    from scipy.spatial import cKDTree
+
+    from virdo_est.metrics import chamfer_distance
+
+    with np.load(truth_path, allow_pickle=False) as z:
+        need = ("frame_log_time_ns", "vertices_m", "deflection_m", "nominal_vertices_m", "tip_vertex")
+        missing = [k for k in need if k not in z.files]
+        if missing:
+            raise ReplayError(f"{truth_path}: not a session truth file (missing {', '.join(missing)})")
+        log_times = np.asarray(z["frame_log_time_ns"], dtype=np.int64)
+        written = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
+        true_v = z["vertices_m"]
+        true_d = z["deflection_m"]
+        nominal = np.asarray(z["nominal_vertices_m"], dtype=np.float64)
+        tip = int(z["tip_vertex"])
+    by_time = {int(t): i for i, t in enumerate(log_times) if written is None or written[i]}
+    cds: list[float] = []
+    derr: list[float] = []
+    terr: list[float] = []
+    tip_true: list[float] = []
+    nn: NDArray[np.int64] | None = None
+    for r in results:
+        est = r.estimate
+        i = by_time.get(int(r.log_time_ns))
+        if i is None or est is None or bool(getattr(est, "flagged", False)):
+            continue
+        verts = np.asarray(est.vertices_m, dtype=np.float64)
+        if nn is None:
+            est_nominal = verts - np.asarray(est.deflection_m, dtype=np.float64)
+            nn = cKDTree(est_nominal).query(nominal)[1].astype(np.int64)
+        tv = np.asarray(true_v[i], dtype=np.float64)
+        cds.append(float(chamfer_distance(verts / scale_m, tv / scale_m)))
+        ed = np.asarray(est.deflection_m, dtype=np.float64)[nn]
+        td = np.asarray(true_d[i], dtype=np.float64)
+        derr.append(float(np.linalg.norm(ed - td, axis=1).mean()))
+        terr.append(float(np.linalg.norm(ed[tip] - td[tip])))
+        tip_true.append(float(np.linalg.norm(td[tip])))
+    if not cds:
+        raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
+    return {
+        "frames_compared": float(len(cds)),
+        "cd_mean": float(np.mean(cds)),
+        "cd_median": float(np.median(cds)),
+        "deflection_err_m_mean": float(np.mean(derr)),
+        "tip_deflection_err_m_mean": float(np.mean(terr)),
+        "tip_deflection_m_mean": float(np.mean(tip_true)),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# PNG report
+# ---------------------------------------------------------------------------------------------------------
+def write_png_report(results: list[FrameResult], path: Path, *, truth_path: Path | None, title: str) -> None:
+    """Deflection over time (estimate, and truth when known), solver residual, latent code; atomic."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not results:
+        raise ReplayError("no frame to plot")
+    t0 = results[0].log_time_ns
+    t = np.array([(r.log_time_ns - t0) / 1e9 for r in results])
+    tip_est = np.array([float(np.linalg.norm(r.estimate.tip_deflection_m)) * 1e3 for r in results])
+    flagged = np.array([bool(r.estimate.flagged) for r in results])
+    resid = np.array([float(r.estimate.residual) for r in results])
+    latent = np.stack([np.asarray(r.estimate.latent, dtype=np.float64) for r in results])
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    ax = axes[0]
+    ax.plot(t, tip_est, label="estimate", color="tab:blue")
+    if flagged.any():
+        ax.plot(t[flagged], tip_est[flagged], "x", color="tab:red", label="flagged frame")
+    if truth_path is not None and truth_path.exists():
+        with np.load(truth_path, allow_pickle=False) as z:
+            keep = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
+            tt = np.asarray(z["frame_log_time_ns"], dtype=np.int64)
+            tip_true = np.linalg.norm(np.asarray(z["tip_deflection_m"]), axis=1) * 1e3
+        if keep is not None:
+            tt, tip_true = tt[keep], tip_true[keep]
+        ax.plot((tt - t0) / 1e9, tip_true, "--", color="k", label="ground truth")
+    ax.set_ylabel("tip deflection (mm)")
+    ax.legend(loc="upper right")
+    ax.set_title(title)
+    axes[1].semilogy(t, np.maximum(resid, 1e-12), color="tab:green")
+    axes[1].set_ylabel("solver residual")
+    for j in range(latent.shape[1]):
+        axes[2].plot(t, latent[:, j], label=f"c[{j}]")
+    axes[2].set_ylabel("latent contact feature")
+    axes[2].set_xlabel("time since first frame (s)")
+    axes[2].legend(loc="upper right", ncol=min(4, latent.shape[1]))
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the pipeline
+# ---------------------------------------------------------------------------------------------------------
+def _progress(total: int | None, enabled: bool, desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, disable=not enabled, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
+
+
+def _depth_count(source: Any, topic: str) -> int | None:
+    try:
+        return int(source.topic(topic).count)
+    except Exception:  # a count is only for the progress bar
+        return None
+
+
+def replay_log(log_path: str | os.PathLike[str], options: ReplayOptions | None = None) -> ReplayReport:
+    """Estimate the tool's shape at every depth frame of a recorded log and write the requested outputs.
+
+    ``log_path``: a ``.mcap`` file, a ROS 1 ``.bag`` or a ROS 2 bag folder (never modified). Returns the
+    :class:`ReplayReport` (also written as JSON when ``options.json_report`` is set). Raises
+    :class:`~replay.errors.ReplayError` (or another domain error) with a one-line message for bad input.
+    """
+    from replay.sources import open_log
+    from replay.topics import select_topics
+    from virdo_est.estimator import Estimator, EstimatorConfig
+    from virdo_est.model.io import load_model
+
+    opts = options or ReplayOptions()
+    log = Path(log_path)
+    if not log.exists():
+        raise ReplayError(f"{log}: no such log file or folder")
+    wall0 = time.perf_counter()
+    times = StageTimes()
+
+    from replay.simulate import find_truth
+
+    truth = opts.truth
+    if truth is None and opts.use_truth:
+        truth = find_truth(log)
+    if truth is not None and not Path(truth).exists():
+        raise ReplayError(f"--truth {truth}: no such file")
+
+    calib = CalibrationFile.load(opts.calib) if opts.calib is not None else None
+    model = load_model(opts.model)
+    obj_name = _resolve_object(model, opts, calib, truth)
+    obj_index = model.object_index(obj_name)
+
+    info = model.objects[obj_index]
+    nominal_m = np.asarray(info.mesh_vertices, dtype=np.float64) * float(info.scale_m) + np.asarray(
+        info.center_m, dtype=np.float64
+    )
+    object_frame = opts.object_frame or (OBJECT_FRAME if calib is not None and calib.object is not None else "tool")
+    calib_file = calib or CalibrationFile()
+    if calib_file.crop is None:
+        calib_file = calib_file.with_section(
+            crop=CropSection(
+                box=default_crop_box(nominal_m, frame=object_frame, margin_m=opts.crop_margin_m),
+                exclude=default_exclusions(obj_name, frame=object_frame),
+            )
+        )
+    pre_config = PreprocessConfig(object_frame=object_frame)
+
+    results: list[FrameResult] = []
+    with open_log(log) as source:
+        selection = select_topics(source, opts.topics, require_wrench=False)
+        ft = calib.ft if calib is not None else None
+        tare_note = "calibration file [ft]" if ft is not None else "none (raw wrench)"
+        if ft is None and opts.tare == "auto" and selection.wrench is not None:
+            stamps, forces, torques, wframe = _wrench_samples(source, selection.wrench, 30_000_000_000)
+            try:
+                ft = _tare(stamps, forces, torques, frame=wframe)
+            except CalibrationError as exc:
+                raise ReplayError(
+                    f"{log}: --tare auto found no unloaded static stretch in {selection.wrench} ({exc}); "
+                    "give an F/T calibration with --calib or use --tare off"
+                ) from exc
+            tare_note = (
+                f"auto: mean of {selection.wrench} over its first static stretch "
+                f"(bias {np.round(ft.bias_force_N, 3).tolist()} N)"
+            )
+        elif ft is None:
+            ft = FTCalibration(bias_force_N=np.zeros(3), bias_torque_Nm=np.zeros(3))
+        pre = SessionPreprocessor(calibration=calib_file, ft=ft, config=pre_config)
+        estimator = Estimator(model, object=obj_name, config=EstimatorConfig())
+        flags: dict[str, int] = {}
+        bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
+        t_read = time.perf_counter()
+        frames_iter = iter(_iter_frames(source, selection, opts))
+        while True:
+            try:
+                frame = next(frames_iter)
+            except StopIteration:
+                break
+            t_got = time.perf_counter()
+            times.read += t_got - t_read
+            results.append(_process_frame(frame, pre, estimator, flags, times))
+            bar.update(1)
+            t_read = time.perf_counter()
+        bar.close()
+        align_stats = dict(_iter_frames.stats.as_dict())  # type: ignore[attr-defined]
+    if not results:
+        raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
+
+    if opts.smooth == "rts":
+        t0 = time.perf_counter()
+        smoothed = estimator.smooth()
+        results = [replace(r, estimate=s) for r, s in zip(results, smoothed, strict=True)]
+        times.smooth += time.perf_counter() - t0
+
+    outputs: dict[str, str] = {}
+    t0 = time.perf_counter()
+    if opts.rrd is not None or opts.mcap is not None:
+        from replay.writeout import write_outputs
+
+        outputs.update(
+            write_outputs(
+                log,
+                results,
+                selection=selection,
+                options=opts,
+                object_frame=object_frame,
+                tf=pre.tf,
+            )
+        )
+    times.write += time.perf_counter() - t0
+
+    accuracy = None
+    scale_m = float(model.objects[obj_index].scale_m)
+    if truth is not None:
+        accuracy = accuracy_against_truth(results, Path(truth), scale_m=scale_m)
+        outputs["truth"] = str(truth)
+    if opts.png_report is not None:
+        t0 = time.perf_counter()
+        write_png_report(
+            results, opts.png_report, truth_path=Path(truth) if truth else None, title=f"{log.name}: {obj_name}"
+        )
+        outputs["png"] = str(opts.png_report)
+        times.write += time.perf_counter() - t0
+
+    wall = time.perf_counter() - wall0
+    duration = (results[-1].log_time_ns - results[0].log_time_ns) / 1e9 if len(results) > 1 else 0.0
+    # the recording's duration counts one frame period past the last frame
+    if len(results) > 1:
+        duration += duration / (len(results) - 1)
+    flagged = sum(1 for r in results if bool(getattr(r.estimate, "flagged", False)))
+    mesh_s = float(getattr(estimator, "mesh_seconds", 0.0))
+    times.mesh += mesh_s
+    times.solve = max(0.0, times.solve - mesh_s)
+    report = ReplayReport(
+        log=str(log),
+        frames=len(results),
+        frames_estimated=len(results) - flagged,
+        frames_flagged=flagged,
+        wall_s=wall,
+        fps=len(results) / wall if wall > 0 else math.inf,
+        realtime_factor=duration / wall if wall > 0 else math.inf,
+        duration_s=duration,
+        stage_s=asdict(times),
+        align=align_stats,
+        object=obj_name,
+        object_frame=object_frame,
+        model=str(opts.model),
+        smooth=opts.smooth,
+        tare=tare_note,
+        topics=selection.as_dict(),
+        flags={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
+        accuracy=accuracy,
+        outputs=outputs,
+        options=_options_dict(opts),
+    )
+    if opts.json_report is not None:
+        _atomic_write_text(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")
+        outputs["json"] = str(opts.json_report)
+    return report
+
+
+def _options_dict(opts: ReplayOptions) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in asdict(opts).items():
+        out[k] = str(v) if isinstance(v, Path) else v
+    return out
