@@ -82,7 +82,7 @@ station_points_m               (K, 3)           load-station patch centroids (no
 ft_time_ns, ft_wrench          (M,), (M, 6)     every F/T sample's true time and the noiseless wrench
                                                 (bias + weight + contact), sensor frame
 ft_calibration_holds_ns        (P, 2) int64     [start, end) of each held calibration orientation (P may be 0)
-ft_calibration_R_sensorhome_sensor (P, 3, 3)    each held sensor orientation relative to its home pose
+ft_calibration_rotations       (P, 3, 3)        ``R_sensorhome_sensor`` of each held orientation
 ft_bias_force_N / _torque_Nm   (3,)             F/T bias, sensor frame
 ft_noise_force_N / _torque_Nm  ()               F/T noise sigma
 mass_kg, com_m, com_sensor_m   (), (3,), (3,)   tool mass and centre of mass (tool frame, sensor frame)
@@ -1359,7 +1359,7 @@ def simulate_session(
             "station_points_m": load.station_points,
             "ft_time_ns": ft_t,
             "ft_calibration_holds_ns": schedule.holds_ns,
-            "ft_calibration_R_sensorhome_sensor": schedule.rotations,
+            "ft_calibration_rotations": schedule.rotations,
             "ft_wrench": ft_true,
             "ft_bias_force_N": bias[:3].copy(),
             "ft_bias_torque_Nm": bias[3:].copy(),
