@@ -136,6 +136,40 @@ def measure_ours(path: Path) -> int:
     return n
 
 
+def mesh_encode_figures(n_vertices: int = 10242, repeat: int = 5) -> str:
+    """ms per frame to serialise the annotated log's SceneUpdate mesh: numpy writer vs rosbags on objects."""
+    from replay.sinks import FrameOutput
+    from replay.sinks.mcap_sink import SCENE_UPDATE, _Encoder
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(n_vertices, 3)).astype(np.float32)
+    out = FrameOutput(
+        index=0,
+        log_time_ns=0,
+        stamp_ns=0,
+        frame_id="tool",
+        vertices_m=v,
+        faces=rng.integers(0, n_vertices, size=(2 * n_vertices, 3)),
+        deflection_m=0.01 * v,
+        latent=np.zeros(4),
+        latent_cov=np.eye(4),
+        status="converged",
+        flagged=False,
+        residual=0.0,
+        iterations=0,
+    )
+    enc = _Encoder(2, "/virdo_est", None)
+    assert enc.mesh_bytes(out) == enc._ser(SCENE_UPDATE, enc.mesh_dict(out))
+    t = time.perf_counter()
+    for _ in range(repeat):
+        enc.mesh_bytes(out)
+    fast = (time.perf_counter() - t) / repeat * 1e3
+    t = time.perf_counter()
+    enc._ser(SCENE_UPDATE, enc.mesh_dict(out))
+    slow = (time.perf_counter() - t) * 1e3
+    return f"mesh encode ({n_vertices} vertices): numpy writer {fast:.1f} ms/frame, rosbags objects {slow:.0f} ms/frame"
+
+
 def child(kind: str, path: Path) -> None:
 
     import replay.align
@@ -163,6 +197,7 @@ def main() -> None:
     ap.add_argument("--size-gb", type=float, default=1.0, help="depth payload per log (GB)")
     ap.add_argument("--keep", type=Path, default=None, help="write the logs here and keep them")
     ap.add_argument("--repeat", type=int, default=3, help="runs of each reader (best is reported)")
+    ap.add_argument("--mesh-only", action="store_true", help="only the mesh-encoding figure")
     ap.add_argument("--child", nargs=2, metavar=("KIND", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -175,6 +210,9 @@ def main() -> None:
         f"load={os.getloadavg()[0]:.1f} python={platform.python_version()} rosbags={version('rosbags')} "
         f"mcap={version('mcap')}"
     )
+    print(mesh_encode_figures())
+    if args.mesh_only:
+        return
     root = args.keep or Path(tempfile.mkdtemp(prefix="virdo-est-bench-", dir="/tmp"))
     root.mkdir(parents=True, exist_ok=True)
     try:
