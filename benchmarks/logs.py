@@ -7,12 +7,12 @@ a fresh subprocess (so peak RSS is per run):
 - ``bare``: rosbags ``AnyReader`` iterating the same depth + camera-info + wrench connections, deserialising
   every message and viewing each depth image as a uint16 numpy array (the floor any reader on top of rosbags
   pays);
-- ``ours``: ``open_log`` -> ``select_topics`` -> ``align.frames`` (depth to float32 metres with invalid
-  pixels as NaN, wrench interpolated at each stamp, camera info attached).
+- ``ours``: ``open_log`` -> ``select_topics`` -> ``align.frames`` (typed records: depth pixels as recorded,
+  wrench interpolated at each stamp, camera info attached);
+- ``ours+m``: the same, also touching ``frame.depth.depth_m`` (the float32-metres conversion, ~0.5 ms/frame).
 
 Each reader runs ``--repeat`` times, interleaved, and the best run counts. Prints frames/s for both, their
-ratio (goal >= 0.8) and the peak RSS of ``ours`` (goal < 1 GB), with the
-machine. Usage::
+ratio (goal >= 0.8) and the peak RSS of ``ours`` (goal < 1 GB), with the machine. Usage::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/logs.py [--size-gb 1.0] [--keep DIR] [--repeat 3]
 """
@@ -121,7 +121,7 @@ def measure_bare(path: Path) -> int:
     return n
 
 
-def measure_ours(path: Path) -> int:
+def measure_ours(path: Path, *, metres: bool = False) -> int:
     from replay.align import frames
     from replay.sources import open_log
     from replay.topics import select_topics
@@ -131,6 +131,8 @@ def measure_ours(path: Path) -> int:
         al = frames(log, select_topics(log))
         for f in al:
             assert f.wrench is not None
+            if metres:
+                assert f.depth.depth_m.dtype == np.float32
             n += 1
         assert al.stats.wrench_missing == 0
     return n
@@ -177,7 +179,7 @@ def child(kind: str, path: Path) -> None:
     import replay.topics  # noqa: F401
 
     t = time.perf_counter()
-    n = measure_bare(path) if kind == "bare" else measure_ours(path)
+    n = measure_bare(path) if kind == "bare" else measure_ours(path, metres=kind == "ours+m")
     dt = time.perf_counter() - t
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({"kind": kind, "frames": n, "seconds": dt, "fps": n / dt, "peak_rss_mb": rss_mb}))
@@ -226,18 +228,21 @@ def main() -> None:
                     f"{label}: wrote {counts['frames']} depth frames + {counts['wrench']} wrench samples, "
                     f"{size:.2f} GB in {time.perf_counter() - t:.1f} s"
                 )
-            bares, ourss = [], []
+            runs: dict[str, list[dict[str, float]]] = {"bare": [], "ours": [], "ours+m": []}
             for _ in range(args.repeat):  # interleaved, best of N: the machine is shared
-                bares.append(run_child("bare", path))
-                ourss.append(run_child("ours", path))
-            bare = min(bares, key=lambda r: r["seconds"])
-            ours = min(ourss, key=lambda r: r["seconds"])
+                for kind, results in runs.items():
+                    results.append(run_child(kind, path))
+            bare, ours, ours_m = (min(runs[k], key=lambda r: r["seconds"]) for k in ("bare", "ours", "ours+m"))
             assert bare["frames"] == ours["frames"], (bare, ours)
             print(
                 f"{label}: bare rosbags {bare['fps']:.0f} frames/s ({bare['seconds']:.2f} s), "
                 f"read+align {ours['fps']:.0f} frames/s ({ours['seconds']:.2f} s), "
                 f"ratio {ours['fps'] / bare['fps']:.2f} (goal >= 0.8); peak RSS ours {ours['peak_rss_mb']:.0f} MB, "
                 f"bare {bare['peak_rss_mb']:.0f} MB (goal < 1024 MB)"
+            )
+            print(
+                f"{label}: read+align+depth_m {ours_m['fps']:.0f} frames/s, ratio {ours_m['fps'] / bare['fps']:.2f}; "
+                f"peak RSS {ours_m['peak_rss_mb']:.0f} MB"
             )
     finally:
         if args.keep is None:
