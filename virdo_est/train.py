@@ -189,8 +189,8 @@ class ValidationConfig:
     """The validation metric: bidirectional mean-squared CD (normalised units²) between the marching-cubes
     vertices of the predicted SDF on a ``resolution``³ grid over [−1, 1]³ and the true surface nodes."""
 
-    resolution: int = 48
-    """Grid points per axis."""
+    resolution: int = 128
+    """Grid points per axis (evaluated narrow-band; the built-in tools are ~0.02–0.08 thick, normalised)."""
     max_scenes: int = 6
     """At most this many validation scenes (spread evenly over the list)."""
     max_points: int = 4000
@@ -253,7 +253,7 @@ class TrainConfig:
             deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500,
                                          time_budget_s=30.0)
         return cls(model=model, nominal=nominal, deform=deform,
-                   validation=ValidationConfig(resolution=32 if quick else 48))
+                   validation=ValidationConfig(resolution=64 if quick else 128))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -436,23 +436,23 @@ def reconstruction_cd(
     sdf_fn: Callable[[Tensor], Tensor], truth: np.ndarray, *, resolution: int, max_points: int,
     rng: np.random.Generator,
 ) -> float:
-    """Bidirectional mean-squared CD (normalised units²) between marching-cubes vertices of ``sdf_fn`` on a
-    ``resolution``³ grid over [−1, 1]³ and ``truth`` (S, 3); ``inf`` when the zero level set is empty.
+    """Bidirectional mean-squared CD (normalised units²) between the marching-cubes vertices of ``sdf_fn``
+    on a ``resolution``³ grid over [−1, 1]³ and ``truth`` (S, 3); ``inf`` when the zero level set is empty.
 
-    sdf_fn maps points (1, N, 3) → SDF (1, N)."""
-    from skimage.measure import marching_cubes
+    sdf_fn maps points (1, N, 3) → SDF (1, N). The grid is evaluated coarse-to-fine near the surface
+    (:func:`virdo_est.meshing.reconstruct`), so thin tools (a few hundredths thick in normalised units) get
+    the fine resolution they need at a fraction of R³ evaluations.
+    """
+    from virdo_est.meshing import GridConfig, reconstruct
 
-    axis = np.linspace(-1.0, 1.0, resolution, dtype=np.float32)
-    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
-    values = []
-    with torch.no_grad():
-        for start in range(0, len(grid), 65536):
-            values.append(sdf_fn(torch.from_numpy(grid[start : start + 65536])[None])[0].numpy())
-    vol = np.concatenate(values).reshape(resolution, resolution, resolution)
-    if not (vol.min() < 0.0 < vol.max()):
+    def numpy_sdf(points: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return sdf_fn(torch.from_numpy(np.ascontiguousarray(points, np.float32))[None])[0].numpy()
+
+    mesh, _ = reconstruct(numpy_sdf, GridConfig(resolution=resolution))
+    verts = mesh.vertices.astype(np.float64)
+    if len(verts) == 0:
         return math.inf
-    verts, _, _, _ = marching_cubes(vol, level=0.0, spacing=(2.0 / (resolution - 1),) * 3)
-    verts = verts - 1.0
     if len(verts) > max_points:
         verts = verts[rng.choice(len(verts), size=max_points, replace=False)]
     gt = truth if len(truth) <= max_points else truth[rng.choice(len(truth), size=max_points, replace=False)]

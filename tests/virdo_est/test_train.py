@@ -327,3 +327,31 @@ def test_stage2_freezes_object_module_unless_asked(data: TrainingData, unfreeze:
     changed_obj = any(not torch.equal(after[k], end_of_stage1[k]) for k in obj_keys)
     assert changed_obj == unfreeze
     assert any(not torch.equal(after[k], end_of_stage1[k]) for k in force_keys)
+
+
+def test_validation_cd_oracle_on_spheres() -> None:
+    from virdo_est.train import reconstruction_cd
+
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(3000, 3))
+    truth = 0.5 * truth / np.linalg.norm(truth, axis=1, keepdims=True)
+
+    def cd(radius: float) -> float:
+        return reconstruction_cd(lambda x: x.norm(dim=-1) - radius, truth, resolution=64, max_points=4000,
+                                 rng=np.random.default_rng(1))
+
+    base = cd(0.5)
+    assert base < 1e-3  # sampling floor of 3000 random points on the sphere
+    # a 0.02 larger sphere adds ≈ 0.02² in each direction
+    assert cd(0.52) - base == pytest.approx(2 * 0.02**2, rel=0.25)
+    # a 0.02-thick plate (the thinnest built-in tool) is missed at 64 but found at the default 128; an SDF
+    # with no zero set gives inf
+    def plate(res: int) -> float:
+        return reconstruction_cd(lambda x: x[..., 2].abs() - 0.01, truth, resolution=res, max_points=500,
+                                 rng=np.random.default_rng(1))
+
+    assert plate(64) == math.inf
+    assert ValidationConfig().resolution == 128
+    assert math.isfinite(plate(128))
+    assert reconstruction_cd(lambda x: x.norm(dim=-1) + 1.0, truth, resolution=16, max_points=100,
+                             rng=rng) == math.inf
