@@ -68,6 +68,7 @@ __all__ = [
     "ShapeConfig",
     "ShapeEstimate",
     "SolverConfig",
+    "latent_prior_from_dataset",
 ]
 
 
@@ -131,10 +132,11 @@ class SolverConfig:
     warm_start: Literal["filter", "previous", "cold"] = "filter"
     """Start each solve from the filter's prediction, the previous frame's estimate, or cold (the prior mean
     for LM; N(0, init_std²) for Adam)."""
-    prior_mean: float = 0.0
-    """Mean of the weak Gaussian prior on every component of c."""
-    prior_std: float = 2.0
-    """Std of that prior (latent units); it keeps unobservable directions of c bounded."""
+    prior_mean: float | tuple[float, ...] = 0.0
+    """Mean of the Gaussian prior on c: one value for every component, or k values (see
+    :func:`latent_prior_from_dataset` for the training codes' statistics)."""
+    prior_std: float | tuple[float, ...] = 2.0
+    """Std of that prior (latent units), one or k values; it keeps unobservable directions of c bounded."""
     free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
     """Free-space residuals along the camera rays."""
 
@@ -143,8 +145,11 @@ class SolverConfig:
             raise ConfigError(f"solver config: method must be lm|gauss_newton|adam, got {self.method!r}")
         if self.warm_start not in ("filter", "previous", "cold"):
             raise ConfigError(f"solver config: warm_start must be filter|previous|cold, got {self.warm_start!r}")
-        if not (math.isfinite(self.prior_std) and self.prior_std > 0):
+        std = np.atleast_1d(np.asarray(self.prior_std, dtype=np.float64))
+        if not (np.all(np.isfinite(std)) and np.all(std > 0)):
             raise ConfigError(f"solver config: prior_std must be > 0, got {self.prior_std}")
+        if not np.all(np.isfinite(np.atleast_1d(np.asarray(self.prior_mean, dtype=np.float64)))):
+            raise ConfigError(f"solver config: prior_mean must be finite, got {self.prior_mean}")
 
 
 @dataclass(frozen=True)
@@ -332,7 +337,14 @@ class Estimator:
             raise EstimatorError(f"shape.tip_vertex {tip} is outside the {len(self.nominal_m)} mesh vertices")
         self.tip_vertex = int(tip)
         s = self.config.solver
-        self._prior_c = LatentPrior.isotropic(np.full(self.k, s.prior_mean), s.prior_std)
+        try:
+            mean = np.broadcast_to(np.asarray(s.prior_mean, dtype=np.float64), (self.k,))
+            std = np.broadcast_to(np.asarray(s.prior_std, dtype=np.float64), (self.k,))
+        except ValueError:
+            raise EstimatorError(
+                f"solver.prior_mean/prior_std must have 1 or {self.k} values, got {s.prior_mean}, {s.prior_std}"
+            ) from None
+        self._prior_c = LatentPrior.isotropic(mean.copy(), std.copy())
         if s.method == "adam":
             self._solver: AdamSolver | LevenbergMarquardtSolver = AdamSolver(s.adam)
         elif s.method == "gauss_newton":
@@ -661,3 +673,33 @@ class Estimator:
         grid = evaluate_sdf_grid(sdf, GridConfig(resolution=res))
         mesh = marching_cubes(grid)
         return self.info.to_metres(mesh.vertices), np.asarray(mesh.faces, dtype=np.int32)
+
+
+def latent_prior_from_dataset(
+    model: VirdoModel,
+    dataset: Any,
+    object_name: str | None = None,
+    *,
+    split: str = "train",
+    inflate: float = 3.0,
+    floor: float = 0.02,
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Mean (k,) and std (k,) of the contact features c = ReLU(fc1(PointNet(Q))) over a dataset's BCs.
+
+    The trained model only ever saw these codes; a prior N(mean, (inflate · std, at least ``floor``)²) keeps the
+    inferred c in that distribution (the paper's inference leaves c unconstrained). ``dataset``: a
+    ``virdo_est.dataset.Dataset``; ``object_name`` None pools every object of the model. Returns tuples, ready
+    for ``SolverConfig(prior_mean=..., prior_std=...)``.
+    """
+    codes = []
+    for b in dataset.split(split, object=object_name):
+        if b.object not in model.object_names:
+            continue
+        Q = torch.as_tensor(np.asarray(b.arrays()["contact_points"], dtype=np.float32))[None]
+        with torch.no_grad():
+            codes.append(model.contact_feature(Q)[0].double().numpy())
+    if not codes:
+        raise EstimatorError(f"latent_prior_from_dataset: no {split!r} BCs for {object_name or 'the model'}")
+    arr = np.stack(codes)
+    std = np.maximum(inflate * arr.std(0), floor)
+    return tuple(float(v) for v in arr.mean(0)), tuple(float(v) for v in std)

@@ -160,7 +160,6 @@ def dataset_sequence(
     occluders = []
     if view.occluder:
         occluders.append(_grip_block(V0))
-    dt_ns = round(1e9 / fps)
     frames = []
     for i, (a, b, w) in enumerate(blend_weights(n_frames, len(disp))):
         V = V0 + (1 - w) * disp[a] + w * disp[b]
@@ -168,7 +167,7 @@ def dataset_sequence(
         pts = render.render_partial_view(V, faces, intrinsics=K, T_mesh_cam=T, noise=noise, rng=rng,
                                          occluders=occluders)
         frames.append(SequenceFrame(
-            points_m=np.asarray(pts, dtype=np.float32), force_N=u, t_ns=i * dt_ns, truth_vertices_m=V,
+            points_m=np.asarray(pts, dtype=np.float32), force_N=u, t_ns=round(i * 1e9 / fps), truth_vertices_m=V,
             truth_faces=faces, camera_origin_m=eye.copy(), source=f"{names[a]}→{names[b]} w={w:.2f}",
         ))
     return frames
@@ -255,7 +254,6 @@ def model_sequence(
     vd = vd / np.linalg.norm(vd)
     with torch.no_grad():
         theta_o = model.object_params([idx])
-    dt_ns = round(1e9 / fps)
     centre = 0.5 * (V.min(0) + V.max(0))
     frames = []
     for t, (c, u) in enumerate(zip(codes, forces_N, strict=True)):
@@ -272,7 +270,7 @@ def model_sequence(
         with torch.no_grad():
             xv, _ = model.deformed_positions(torch.as_tensor(V, dtype=torch.float32)[None], theta_d)
         frames.append(SequenceFrame(
-            points_m=info.to_metres(x[ok]).astype(np.float32), force_N=u.copy(), t_ns=t * dt_ns,
+            points_m=info.to_metres(x[ok]).astype(np.float32), force_N=u.copy(), t_ns=round(t * 1e9 / fps),
             truth_vertices_m=info.to_metres(xv[0].numpy()), truth_faces=F.astype(np.int32),
             camera_origin_m=info.to_metres(centre + 3.0 * vd), truth_latent=c.copy(), source="model",
         ))
