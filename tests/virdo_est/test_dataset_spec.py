@@ -153,3 +153,28 @@ def test_spec_file_errors(tmp_path: Path) -> None:
         load_spec(tmp_path / "noload.toml")
     with pytest.raises(DatasetError, match="needs both"):
         make_dataset(tmp_path / "o", BuildConfig(objects=(), spec_file=str(tmp_path / "noload.toml")))
+
+
+def test_spec_solver_selects_the_nonlinear_model(tmp_path: Path) -> None:
+    # a soft strip with a large tip load: the neo-Hookean tip deflects less than linear theory and swings in
+    spec = tmp_path / "soft.toml"
+    soft = SPEC.split("[[load]]", maxsplit=1)[0].replace("E = 2.0e9", "E = 2.0e6").replace("nu = 0.0", "nu = 0.3")
+    soft += "[[load]]\nbox = [0.1495, -0.1, -0.1, 0.2, 0.1, 0.1]\nforce = [0.0, 0.0, 0.015]\n"
+    soft += '[mesh]\nsize = 0.008\ncurvature_points = 0\n[solver]\nmodel = "neo-hookean"\nsteps = 3\n'
+    spec.write_text(soft)
+    mesh = _strip_stl(tmp_path / "soft.stl")
+    ds = make_dataset(
+        tmp_path / "out",
+        BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec), sdf=SdfConfig(n_points=500)),
+    )
+    (bc,) = ds.bcs
+    assert bc.meta["solver"] == "neo-hookean"
+    assert np.linalg.norm(bc.reaction_N + bc.load_N) <= 1e-6 * np.linalg.norm(bc.load_N)
+    obj = ds.objects[0]
+    nom = obj.nominal()["surface_nodes"].astype(np.float64) * obj.scale_m + obj.center_m
+    disp = bc.arrays()["surface_nodes"].astype(np.float64) * obj.scale_m + obj.center_m - nom
+    tip = nom[:, 0] > L - 1e-6
+    free = L - 0.02
+    linear = 0.015 * free**3 / (3 * 2.0e6 * W * T**3 / 12)
+    assert 0.5 * linear < disp[tip, 2].mean() < 0.95 * linear  # α = P L²/EI ≈ 1.0: elastica gives 0.90 of linear
+    assert disp[tip, 0].mean() < -0.02 * free  # the tip moves back towards the clamp

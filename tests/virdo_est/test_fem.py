@@ -173,3 +173,11 @@ def test_stiffness_energy_matches_closed_form_and_scikit_fem() -> None:
     omega = rng.normal(size=3)
     rigid = (np.cross(omega, model.mesh.nodes) + rng.normal(size=3)).ravel()
     assert abs(rigid @ (model.K @ rigid)) < 1e-9 * (u @ (model.K @ u)) / np.sum(A * A) * np.sum(omega * omega)
+
+
+def test_neo_hookean_without_bulk_stiffness_is_refused(strip_nu0: ElasticModel) -> None:
+    ids = strip_nu0.patch(TIP)
+    with pytest.raises(DatasetError, match="neo-Hookean model needs nu > 0"):
+        strip_nu0.solve_nonlinear([Load(ids, np.array([0.0, 0.0, 0.1]))], model="neo-hookean")
+    with pytest.raises(DatasetError, match="unknown nonlinear model"):
+        strip_nu0.solve_nonlinear([Load(ids, np.array([0.0, 0.0, 0.1]))], model="mooney")  # type: ignore[arg-type]

@@ -393,14 +393,30 @@ def _stage_solve(job: _ObjectJob, bcs: Sequence[int], progress: Any = None) -> l
         path = Path(job.out) / job.name / bc_filename(b)
         if b in todo:
             assert model is not None
-            _solve_one(model, plans[b], path, center=center, scale=scale, cfg=cfg)
+            _solve_one(model, plans[b], path, center=center, scale=scale, cfg=cfg, solver=_solver(job))
         if progress is not None:
             progress.put(1)
     return [_bc_record(job, plans[b], scale) for b in bcs]
 
 
+def _solver(job: _ObjectJob) -> tuple[str, int]:
+    """(material model, load steps) of a job: the build's, or a user spec's [solver] when the build is linear."""
+    cfg = job.config
+    if job.source == "user" and cfg.nonlinear == "linear":
+        spec = _user_spec(cfg)
+        return str(spec.solver), int(spec.steps)
+    return cfg.nonlinear, cfg.nonlinear_steps
+
+
 def _solve_one(
-    model: Any, plan: PlannedBC, path: Path, *, center: NDArray[np.float64], scale: float, cfg: BuildConfig
+    model: Any,
+    plan: PlannedBC,
+    path: Path,
+    *,
+    center: NDArray[np.float64],
+    scale: float,
+    cfg: BuildConfig,
+    solver: tuple[str, int],
 ) -> None:
     from virdo_est.dataset.fem import Load
 
@@ -411,13 +427,13 @@ def _solve_one(
         assert plan.target_deflection_m is not None
         unit = model.solve_nodes(plan.surface_ids, plan.direction)
         force = plan.direction * (plan.target_deflection_m / unit.max_deflection_m)
-    if cfg.nonlinear == "linear" or not np.any(force):
+    if solver[0] == "linear" or not np.any(force):
         sol = model.solve_nodes(plan.surface_ids, force)
     else:
         sol = model.solve_nonlinear(
             [Load(plan.surface_ids, force)],
-            model=cfg.nonlinear,
-            steps=cfg.nonlinear_steps,
+            model=solver[0],
+            steps=solver[1],
         )
     deformed = sol.deformed_surface_m
     arrays = _shape_arrays(
@@ -464,7 +480,7 @@ def _bc_record(job: _ObjectJob, plan: PlannedBC, scale: float) -> dict[str, Any]
         "target_deflection_m": plan.target_deflection_m,
         "contact_center_m": plan.center_m.tolist(),
         "n_contact": n_contact,
-        "solver": job.config.nonlinear,
+        "solver": _solver(job)[0],
         "solve_time_s": solve_s,
         "equilibrium_error": eq,
     }

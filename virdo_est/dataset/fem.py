@@ -358,6 +358,28 @@ class ElasticModel:
         sols = self.solve_batch([Load(ids, np.eye(3)[c]) for c in range(3)])
         return np.stack([s.surface_displacement_m for s in sols])
 
+    def _damped_update(
+        self, u: NDArray[np.float64], du: NDArray[np.float64], lam: float, mu: float, model: NonlinearModel
+    ) -> NDArray[np.float64]:
+        """``u + α du`` on the free DOFs with the largest α in 1, 1/2, 1/4, ... that inverts no element."""
+        alpha = 1.0
+        while True:
+            trial = u.copy()
+            trial[self.free_dofs] += alpha * du
+            if model == "svk":
+                return trial  # SVK is defined for any F
+            try:
+                _hyperelastic(self.mesh, trial, lam, mu, model, tangent=False)
+            except _InvertedElementError:
+                alpha /= 2
+                if alpha < 1e-4:
+                    raise DatasetError(
+                        f"nonlinear solve of {self.tool.name!r}: every Newton step inverts an element; "
+                        "use more load steps or a smaller load"
+                    ) from None
+                continue
+            return trial
+
     # --- geometrically nonlinear solve -------------------------------------------------------------
 
     def solve_nonlinear(
@@ -379,6 +401,11 @@ class ElasticModel:
             raise DatasetError(f"unknown nonlinear model {model!r}; use 'neo-hookean' or 'svk'")
         if steps < 1:
             raise DatasetError(f"steps must be >= 1, got {steps}")
+        if model == "neo-hookean" and self.material.nu <= 0.0:
+            raise DatasetError(
+                f"the neo-Hookean model needs nu > 0 (material {self.material.name!r} has nu = "
+                f"{self.material.nu}: no bulk stiffness, Newton diverges); use 'svk'"
+            )
         t0 = time.perf_counter()
         lam, mu = lame(self.material)
         f = self.load_vector(loads)
@@ -395,7 +422,7 @@ class ElasticModel:
                 if np.linalg.norm(res[free]) <= tol * fnorm or Kt is None:
                     break
                 du = _factorise(Kt[free][:, free]).solve(-res[free])
-                u[free] += du
+                u = self._damped_update(u, du, lam, mu, model)
                 total_iter += 1
             else:
                 raise DatasetError(
@@ -404,6 +431,10 @@ class ElasticModel:
                 )
         r_int, _ = _hyperelastic(self.mesh, u, lam, mu, model, tangent=False)
         return self._solution(u, f, loaded, t0, info={"newton_iterations": float(total_iter)}, r_full=r_int - f)
+
+
+class _InvertedElementError(DatasetError):
+    """A trial displacement folds an element (J <= 0)."""
 
 
 def _hyperelastic(
@@ -417,7 +448,7 @@ def _hyperelastic(
     if model == "neo-hookean":
         J = np.linalg.det(F)
         if np.any(J <= 0):
-            raise DatasetError("nonlinear solve inverted an element (J <= 0); use more load steps")
+            raise _InvertedElementError("nonlinear solve inverted an element (J <= 0); use more load steps")
         Finv = np.linalg.inv(F)
         FinvT = np.swapaxes(Finv, -1, -2)
         lnJ = np.log(J)

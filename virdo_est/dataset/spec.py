@@ -15,6 +15,8 @@ The spec format (metres, newtons, pascals, in the mesh's own frame)::
     split = "test"               # optional: "train" (default) or "test"
     [mesh]                       # optional
     size = 0.003                 # target tet size, metres (default 3 mm)
+    curvature_points = 0         # elements per 2π of surface curvature (default 0: size alone decides;
+                                 # gmsh's curvature estimate on a re-parametrised STL over-refines flat faces)
     [solver]                     # optional
     model = "linear"             # "linear" (default), "neo-hookean" or "svk"
     steps = 5                    # load steps of the nonlinear solve
@@ -65,6 +67,7 @@ class ToolSpec:
     mesh_size_m: float
     solver: str
     steps: int
+    curvature_points: int = 0
 
 
 def _check_keys(table: dict[str, Any], allowed: set[str], where: str, path: Path) -> None:
@@ -143,7 +146,10 @@ def load_spec(path: str | os.PathLike[str], *, default_name: str = "user_tool") 
     mesh_t = data.get("mesh", {})
     if not isinstance(mesh_t, dict):
         raise DatasetError(f"{p}: [mesh] must be a table")
-    _check_keys(mesh_t, {"size"}, "[mesh]", p)
+    _check_keys(mesh_t, {"size", "curvature_points"}, "[mesh]", p)
+    curv = mesh_t.get("curvature_points", 0)
+    if isinstance(curv, bool) or not isinstance(curv, int) or curv < 0:
+        raise DatasetError(f"{p}: [mesh].curvature_points must be a non-negative integer, got {curv!r}")
     size = _number(mesh_t, "size", "[mesh]", p) if "size" in mesh_t else MeshConfig().size_m
     if not size > 0:
         raise DatasetError(f"{p}: [mesh].size must be positive metres, got {size}")
@@ -157,7 +163,7 @@ def load_spec(path: str | os.PathLike[str], *, default_name: str = "user_tool") 
     steps = solver_t.get("steps", 5)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise DatasetError(f"{p}: [solver].steps must be a positive integer, got {steps!r}")
-    return ToolSpec(p, name, material, fixture, tuple(loads), size, solver, steps)
+    return ToolSpec(p, name, material, fixture, tuple(loads), size, solver, steps, curv)
 
 
 def load_surface_mesh(path: str | os.PathLike[str]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -208,7 +214,8 @@ def user_tool(mesh_path: str | os.PathLike[str], spec: ToolSpec) -> Tool:
     solve; the load patches are checked per BC by :class:`~virdo_est.dataset.fem.ElasticModel`.
     """
     vertices, faces = load_surface_mesh(mesh_path)
-    tet = mesh_surface_file(vertices, faces, MeshConfig(size_m=spec.mesh_size_m), name=spec.name)
+    config = MeshConfig(size_m=spec.mesh_size_m, curvature_points=spec.curvature_points)
+    tet = mesh_surface_file(vertices, faces, config, name=spec.name)
     tool = tool_from_tet_mesh(spec.name, tet, material=spec.material, fixture=spec.fixture, contact_axis=None)
     if not spec.fixture.contains(tet.nodes).any():
         raise DatasetError(
