@@ -4,7 +4,7 @@ Public API (everything in metres, newtons, the tool's object frame)::
 
     from virdo_est.dataset import build_tool, ElasticModel, Box
     tool = build_tool("spatula")                 # gmsh tet mesh, surface mesh, material, default fixture
-    solver = ElasticModel(tool)                  # P2 stiffness assembled and factorised ONCE (≈2–4 s at 3 mm)
+    solver = ElasticModel(tool)                  # P2 stiffness assembled and factorised ONCE (a few s at 3 mm)
     sol = solver.solve(Box((0.23, -0.01, -0.01), (0.25, 0.01, 0.0)), np.array([0.0, 0.0, 2.0]))
     sol.surface_displacement_m                   # (S, 3) displacement of tool.surface_vertices_m
     sol.deformed_surface_m                       # (S, 3) = tool.surface_vertices_m + the above
@@ -20,9 +20,16 @@ Public API (everything in metres, newtons, the tool's object frame)::
 * Every solve computes the fixture reaction from ``K u − f`` on the clamped DOFs and checks
   ``|reaction + load| <= 1e-6 |load|`` (a near-singular K shows up there, not as an exception); a violation
   raises :class:`~virdo_est.errors.DatasetError`.
-* ``solve_nonlinear(...)`` (same load arguments): total-Lagrangian Newton with load steps for a
-  St Venant–Kirchhoff or compressible neo-Hookean material, for soft tools or large rotations (slow: one
-  factorisation per Newton iteration).
+* ``solve_nonlinear([Load(surface_ids, force_N), ...], model="neo-hookean" | "svk", steps=5)``:
+  total-Lagrangian Newton with load steps for a St Venant–Kirchhoff or compressible neo-Hookean material,
+  for soft tools or large rotations (slow: one factorisation per Newton iteration; the neo-Hookean model
+  needs ν > 0).
+* Indices: ``tool.surface_node_ids`` (S,) maps surface nodes to FEM vertices (``tool.tet_mesh.nodes``);
+  ``tool.surface_faces`` (F, 3) triangulates ``tool.surface_vertices_m`` (outward), so
+  ``(sol.deformed_surface_m, tool.surface_faces)`` is the deformed surface mesh; ``sol.loaded_surface_ids``
+  are the surface nodes that carried the load; ``sol.displacement_m`` (Nv, 3) covers every FEM vertex.
+* ``solver.mass_kg``, ``solver.center_of_mass_m`` (3,) and ``solver.volume_m3`` give the tool's weight for
+  an F/T model (the static solve itself ignores gravity); ``solver.timings_s`` the set-up costs.
 
 A fixture (a :class:`~virdo_est.dataset.tools.Box`) clamps every FEM node inside it (vertex and edge nodes,
 all three components). A fixture that clamps no node, or a load patch that holds no free surface node, raises
