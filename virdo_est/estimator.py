@@ -57,6 +57,7 @@ from virdo_est.infer import (
     VirdoLatentProblem,
 )
 from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
+from virdo_est.model.hyper import hypo_forward, hypo_forward_tangent
 
 __all__ = [
     "EstimateStatus",
@@ -336,6 +337,10 @@ class Estimator:
         elif not 0 <= tip < len(self.nominal_m):
             raise EstimatorError(f"shape.tip_vertex {tip} is outside the {len(self.nominal_m)} mesh vertices")
         self.tip_vertex = int(tip)
+        self._nominal_t = torch.as_tensor(self.nominal)[None]
+        V = len(self.nominal)
+        self._eye3 = torch.eye(3)
+        self._tangents = torch.eye(3).reshape(3, 1, 1, 3).expand(3, 1, V, 3).contiguous()
         s = self.config.solver
         try:
             mean = np.broadcast_to(np.asarray(s.prior_mean, dtype=np.float64), (self.k,))
@@ -360,6 +365,7 @@ class Estimator:
         self._last_c: np.ndarray | None = None
         self._last_cov: np.ndarray | None = None
         self._last_force: np.ndarray | None = None
+        self._last_vertices: np.ndarray | None = None
 
     # --------------------------------------------------------------------------------------- helpers
     def _prepare_points(self, points_m: Any, index: int) -> np.ndarray:
@@ -436,23 +442,53 @@ class Estimator:
         return self._prior_c.mean.copy()
 
     def shape_from_latent(
-        self, c: np.ndarray, force_N: np.ndarray
+        self, c: np.ndarray, force_N: np.ndarray, *, init: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, bool]:
         """Deformed mesh vertices (V, 3) metres and deflections (V, 3) metres (object frame) for a latent c (k,)
-        and force (3,) N; and whether ``deformed_positions`` converged on every vertex."""
+        and force (3,) N; and whether the inverse deformation converged on every vertex.
+
+        Solves x + D(x) = p for every nominal vertex p (the model's ``deformed_positions`` problem) by Newton's
+        method in float32, started from ``init`` (V, 3) metres (the previous frame's vertices: one or two steps
+        then suffice) or from p − D(p); falls back to the model's float64 ``deformed_positions`` (step halving)
+        where that does not converge.
+        """
         if len(self.nominal) == 0:
             empty = np.zeros((0, 3))
             return empty, empty, True
+        cfg = self.config.shape
         with torch.no_grad():
             ct = torch.as_tensor(np.asarray(c, dtype=np.float32)).reshape(1, self.k)
             ut = torch.as_tensor(np.asarray(force_N, dtype=np.float32)).reshape(1, 3)
             theta_d = self.model.deform_params_from_contact(ct, ut, [self.obj_idx])
-            x, report = self.model.deformed_positions(
-                torch.as_tensor(self.nominal)[None], theta_d,
-                tol=self.config.shape.tol, max_iter=self.config.shape.max_iter,
-            )
+            p = self._nominal_t
+            if init is not None and init.shape == self.nominal.shape and np.all(np.isfinite(init)):
+                x = torch.as_tensor(self.info.to_normalised(init))[None]
+            else:
+                x = p - hypo_forward(p, theta_d)
+            converged = False
+            r = x + hypo_forward(x, theta_d) - p
+            rn = float(r.norm(dim=-1).max())
+            for _ in range(cfg.max_iter):
+                if rn <= cfg.tol:
+                    converged = True
+                    break
+                _, dd = hypo_forward_tangent(x, theta_d, dx=self._tangents)  # (3, 1, V, 3): ∂D/∂x_j
+                J = self._eye3 + dd.permute(1, 2, 3, 0)
+                step = torch.linalg.solve(J, r.unsqueeze(-1)).squeeze(-1)
+                step = torch.where(torch.isfinite(step).all(dim=-1, keepdim=True), step, r)
+                x_new = x - step
+                r_new = x_new + hypo_forward(x_new, theta_d) - p
+                rn_new = float(r_new.norm(dim=-1).max())
+                if not rn_new < rn:  # not contracting: hand over to the model's damped float64 solve
+                    break
+                x, r, rn = x_new, r_new, rn_new
+            if rn <= cfg.tol:
+                converged = True
+            if not converged:
+                x, report = self.model.deformed_positions(p, theta_d, tol=cfg.tol, max_iter=cfg.max_iter)
+                converged = bool(report.converged)
         verts_m = self.info.to_metres(x[0].numpy())
-        return verts_m, verts_m - self.nominal_m, bool(report.converged)
+        return verts_m, verts_m - self.nominal_m, converged
 
     def _residual(self, x: np.ndarray, c: np.ndarray, force: np.ndarray | None) -> float:
         if len(x) == 0 or force is None or not np.all(np.isfinite(c)):
@@ -473,7 +509,8 @@ class Estimator:
             latent = np.full(k, np.nan)
             latent_cov = np.full((k, k), np.nan)
         else:
-            verts, defl, conv = self.shape_from_latent(c, u)
+            verts, defl, conv = self.shape_from_latent(c, u, init=self._last_vertices)
+            self._last_vertices = verts
             latent = np.asarray(c, dtype=np.float64).copy()
             latent_cov = np.asarray(cov, dtype=np.float64).copy() if cov is not None else np.full((k, k), np.nan)
         if not conv and status is EstimateStatus.OK:
@@ -585,8 +622,9 @@ class Estimator:
             reason = "no usable force: held the last one" if source == "held" else "no force yet: mean force"
         if c_used is None or force is None or len(x) == 0:
             residual = float("nan")
-        elif prob is not None and not prob.estimate_force:
-            residual = float(np.abs(prob.evaluate(c_used)[: prob.num_data]).mean())
+        elif prob is not None:  # first order from the solve's last linearisation (c moved by < its std)
+            v = np.r_[c_used, force] if prob.estimate_force else np.asarray(c_used)
+            residual = prob.residual_near(v)
         else:
             residual = self._residual(x, c_used, force)
         est = self._make(

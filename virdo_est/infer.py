@@ -548,6 +548,7 @@ class VirdoLatentProblem(LatentProblem):
         self._b = [b.float() for b in b_list]  # (hidden,)
         self._lasts = lasts
         self._shapes = model.deform_hyper.shapes
+        self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def dim(self) -> int:
@@ -638,10 +639,10 @@ class VirdoLatentProblem(LatentProblem):
                 # Σ_o δ[n, o] (dW_j h_n)[o]  =  Σ_in (δ_n dW_j)[in] h_n[in]
                 if in_f <= out_f:
                     q = delta @ dW.permute(1, 0, 2).reshape(out_f, d * in_f)  # (N, d·in)
-                    J += torch.einsum("nki,ni->nk", q.reshape(n, d, in_f), inputs[i])
+                    J += torch.bmm(q.view(n, d, in_f), inputs[i].unsqueeze(2)).squeeze(2)
                 else:
                     p = inputs[i] @ dW.permute(2, 0, 1).reshape(in_f, d * out_f)  # (N, d·out)
-                    J += torch.einsum("nko,no->nk", p.reshape(n, d, out_f), delta)
+                    J += torch.bmm(p.view(n, d, out_f), delta.unsqueeze(2)).squeeze(2)
                 J += delta @ db.t()
                 if i > 0:
                     delta = (delta @ theta_d.weights[i][0]) * masks[i - 1]
@@ -649,7 +650,17 @@ class VirdoLatentProblem(LatentProblem):
                 inside = (s[self.n_data :] < 0).to(s.dtype) * self.free_weight
                 J[self.n_data :] *= inside.unsqueeze(1)
             r = self._finish(s)
-        return r.double().numpy(), J.double().numpy()
+        out = r.double().numpy(), J.double().numpy()
+        self.last_linearization = (np.asarray(c, dtype=np.float64).copy(), *out)
+        return out
+
+    def residual_near(self, v: np.ndarray) -> float:
+        """Mean |r_data| at v from the last linearisation (first order; exact evaluation if there is none)."""
+        if self.last_linearization is None:
+            return float(np.abs(self.evaluate(v)[: self.n_data]).mean())
+        v0, r, J = self.last_linearization
+        dv = np.asarray(v, dtype=np.float64) - v0
+        return float(np.abs(r[: self.n_data] + J[: self.n_data] @ dv).mean())
 
 
 def _mlp_value_and_input_grad(x: Tensor, params: HypoParams) -> tuple[Tensor, Tensor]:

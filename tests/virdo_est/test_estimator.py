@@ -227,3 +227,25 @@ def test_readme_example_runs(
     printed = capsys.readouterr().out
     assert re.match(r"(ok|gated|reset|shape_not_converged) tip deflection \d+\.\d mm", printed), printed
     assert virdo_est.Estimator is Estimator
+
+
+def test_shape_matches_the_models_deformed_positions_from_any_start(model: VirdoModel) -> None:
+    est = Estimator(model, object="ball")
+    rng = np.random.default_rng(4)
+    c = rng.normal(0, 0.1, K)
+    with torch.no_grad():
+        theta_d = model.deform_params_from_contact(
+            torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
+        )
+        ref, report = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_d, tol=1e-7)
+    assert report.converged
+    ref_m = model.objects[0].to_metres(ref[0].numpy())
+    assert np.abs(ref_m - est.nominal_m).max() > 1e-3  # a real deformation
+    cold, defl, ok = est.shape_from_latent(c, U)
+    assert ok
+    warm, _, ok2 = est.shape_from_latent(c, U, init=ref_m + rng.normal(0, 1e-4, ref_m.shape))
+    assert ok2
+    tol_m = 2 * est.config.shape.tol * model.objects[0].scale_m
+    assert np.abs(cold - ref_m).max() < tol_m
+    assert np.abs(warm - ref_m).max() < tol_m
+    assert np.allclose(defl, cold - est.nominal_m)

@@ -220,3 +220,17 @@ def test_bad_problem_input_is_a_clear_error(model: VirdoModel) -> None:
         VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=np.zeros((5, 3)))
     with pytest.raises(VirdoError, match="force_N must be 3 finite"):
         VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=np.zeros((5, 3)), force_N=[np.nan, 0, 0])
+
+
+def test_residual_near_is_first_order_accurate(model: VirdoModel) -> None:
+    rng = np.random.default_rng(6)
+    theta_o = round_sdf(model.config.object_net.hidden)
+    c = rng.normal(0, 0.1, K)
+    pts = level_set_points(model, theta_o, c, 200, 1e-3, rng)
+    prob = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, force_N=U)
+    exact0 = float(np.abs(prob.evaluate(c)).mean())
+    assert prob.residual_near(c) == pytest.approx(exact0, rel=1e-5)  # no linearisation yet: exact
+    prob.linearize(c)
+    dc = rng.normal(0, 1e-3, K)
+    exact = float(np.abs(prob.evaluate(c + dc)).mean())
+    assert prob.residual_near(c + dc) == pytest.approx(exact, rel=0.05)
