@@ -249,3 +249,33 @@ def test_shape_matches_the_models_deformed_positions_from_any_start(model: Virdo
     assert np.abs(cold - ref_m).max() < tol_m
     assert np.abs(warm - ref_m).max() < tol_m
     assert np.allclose(defl, cold - est.nominal_m)
+
+
+def test_free_space_samples_lie_on_the_camera_rays(model: VirdoModel) -> None:
+    import json
+
+    from virdo_est.estimator import FreeSpaceConfig
+
+    rng = np.random.default_rng(5)
+    seq = model_sequence(model, "ball", smooth_codes(2, rng), np.tile(U, (2, 1)), n_points=200, rng=rng)
+    fs = FreeSpaceConfig(enabled=True, samples_per_point=2, min_offset=0.05, max_offset=0.2)
+    cfg = EstimatorConfig(solver=SolverConfig(free_space=fs))
+    est = Estimator(model, object="ball", config=cfg)
+    cam = seq[0].camera_origin_m
+    x = est._prepare_points(seq[0].points_m, 0)
+    free = est._free_points(x, cam, 0)
+    assert free is not None
+    assert free.shape == (2 * len(x), 3)
+    cam_n = model.objects[0].to_normalised(cam)
+    src = np.repeat(x, 2, axis=0)
+    to_cam = cam_n - src
+    along = np.sum((free - src) * to_cam, axis=1) / np.linalg.norm(to_cam, axis=1)
+    off = np.linalg.norm(free - src, axis=1)
+    assert np.allclose(along, off, atol=1e-5)  # on the ray towards the camera
+    assert off.min() >= 0.05 - 1e-6
+    assert off.max() <= 0.2 + 1e-6
+    e = est.step(seq[0].points_m, seq[0].force_N, seq[0].t_ns, camera_origin_m=cam)
+    assert e.status is EstimateStatus.OK
+    with pytest.raises(VirdoError, match="camera_origin_m"):
+        est.step(seq[1].points_m, seq[1].force_N, seq[1].t_ns, camera_origin_m=[0.0, np.nan, 0.0])
+    json.dumps(cfg.to_dict())  # the resolved config is JSON-ready (saved next to outputs)
