@@ -342,7 +342,8 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
     """Accuracy of the estimates against the simulator's sidecar (matched by the frames' log times).
 
     ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between the estimated
-    and the true deformed surface vertices, in the model's normalised frame (÷ ``scale_m``²);
+    deformed surface vertices and the true deformed surface (the sidecar's dense ``surface_points_m``, else its
+    vertices), in the model's normalised frame (÷ ``scale_m``²);
     ``deflection_err_m_mean``: mean over frames and true surface vertices of ‖estimated − true deflection‖ (m),
     the estimate taken at the nominal vertex nearest each true vertex; ``tip_deflection_err_m_mean``: the same
     at the tip vertex (m); ``tip_deflection_m_mean``: the mean true tip deflection (m), for scale. Flagged
@@ -359,7 +360,8 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
             raise ReplayError(f"{truth_path}: not a session truth file (missing {', '.join(missing)})")
         log_times = np.asarray(z["frame_log_time_ns"], dtype=np.int64)
         written = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
-        true_v = z["vertices_m"]
+        # dense, area-uniform samples of the true surface when the sidecar has them (no mesh-resolution floor)
+        true_v = z["surface_points_m"] if "surface_points_m" in z.files else z["vertices_m"]
         true_d = z["deflection_m"]
         nominal = np.asarray(z["nominal_vertices_m"], dtype=np.float64)
         tip = int(z["tip_vertex"])

@@ -1,0 +1,227 @@
+"""End to end: simulated sessions in the three formats replayed with the shipped model, outputs read back by
+independent readers; a re-encoded session agrees with the original; the input is never modified; an interrupted
+replay leaves no output that looks complete.
+
+The model is the one shipped in the package (``VIRDO_EST_TEST_MODEL`` may point at another file)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from rosbags.highlevel import AnyReader
+
+from replay.cli import main
+from replay.errors import ReplayError
+from replay.pipeline import ReplayOptions, ReplayReport, replay_log
+from replay.simulate import (
+    CameraConfig,
+    RobustnessConfig,
+    SessionConfig,
+    SessionInfo,
+    TopicConfig,
+    simulate_session,
+)
+
+MODEL = os.environ.get("VIRDO_EST_TEST_MODEL", "default")
+MESH = 0.006  # coarse FEM mesh for the simulator: fast, same physics
+FRAMES = 20
+OBJECT = "spatula"
+
+
+def _cfg(**kw: Any) -> SessionConfig:
+    return replace(SessionConfig(object=OBJECT, frames=FRAMES, mesh_size_m=MESH, seed=3), **kw)
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SessionInfo]:
+    root = tmp_path_factory.mktemp("pipeline_sessions")
+    out = {fmt: simulate_session(root / f"run_{fmt}", config=_cfg(format=fmt)) for fmt in ("mcap", "ros1", "ros2")}
+    out["reencoded"] = simulate_session(
+        root / "run_reencoded",
+        config=_cfg(
+            format="mcap",
+            camera=CameraConfig(encoding="32FC1"),
+            topics=TopicConfig(depth="/rig/depth/image", camera_info="/rig/depth/info", wrench="/wrist/ft"),
+            robustness=RobustnessConfig(drop_depth_fraction=0.05, jitter_ms=2.0, extra_topics=True),
+        ),
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def replays(
+    sessions: dict[str, SessionInfo], tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, tuple[ReplayReport, dict[str, Path], str, str]]:
+    root = tmp_path_factory.mktemp("pipeline_out")
+    results = {}
+    for name, info in sessions.items():
+        before = _digest(info.log_path)
+        suffix = ".bag" if info.format == "ros1" else ".mcap"
+        outs = {
+            "rrd": root / f"{name}.rrd",
+            "mcap": root / f"{name}.annotated{suffix}",
+            "json": root / f"{name}.json",
+            "png": root / f"{name}.png",
+        }
+        report = replay_log(
+            info.log_path,
+            ReplayOptions(
+                model=MODEL,
+                rrd=outs["rrd"],
+                mcap=outs["mcap"],
+                json_report=outs["json"],
+                png_report=outs["png"],
+                progress=False,
+            ),
+        )
+        results[name] = (report, outs, before, _digest(info.log_path))
+    return results
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros1", "ros2"])
+def test_end_to_end_each_format(fmt: str, sessions: dict[str, SessionInfo], replays: dict[str, Any]) -> None:
+    report, outs, before, after = replays[fmt]
+    info = sessions[fmt]
+    assert before == after, "replay modified its input log"
+    assert report.frames == info.depth_frames_written
+    assert report.frames_estimated >= report.frames - 2
+    assert report.accuracy is not None, "the truth sidecar beside the log was not picked up"
+    # a trained model recovers the deflection to well under the deflection itself
+    acc = report.accuracy
+    assert acc["tip_deflection_err_m_mean"] < 0.5 * max(acc["tip_deflection_m_mean"], 0.004)
+    assert acc["cd_mean"] < 5e-3
+
+    js = json.loads(outs["json"].read_text())
+    for key in ("frames", "frames_estimated", "frames_flagged", "wall_s", "fps", "realtime_factor", "accuracy"):
+        assert key in js
+    for key in ("cd_mean", "deflection_err_m_mean", "tip_deflection_err_m_mean"):
+        assert np.isfinite(js["accuracy"][key])
+    assert outs["png"].stat().st_size > 10_000
+
+    # the annotated log, read by rosbags: every input topic with its count, plus the estimates, one per frame
+    with AnyReader([info.log_path]) as r_in:
+        counts_in = {c.topic: 0 for c in r_in.connections}
+        for c, _, _ in r_in.messages():
+            counts_in[c.topic] += 1
+    with AnyReader([outs["mcap"]]) as r_out:
+        counts_out: dict[str, int] = {}
+        types_out = {}
+        for c, _, _ in r_out.messages():
+            counts_out[c.topic] = counts_out.get(c.topic, 0) + 1
+            types_out[c.topic] = c.msgtype
+    for topic, n in counts_in.items():
+        assert counts_out.get(topic) == n, topic
+    added = {t: n for t, n in counts_out.items() if t.startswith("/virdo_est/")}
+    assert added, "no estimate topic in the annotated log"
+    assert all(n == report.frames for n in added.values()), added
+    assert "sensor_msgs/msg/PointCloud2" in {types_out[t] for t in added}
+
+
+def test_annotated_mcap_read_by_mcap_ros2(replays: dict[str, Any]) -> None:
+    """The second, independent reader (mcap + mcap-ros2-support) agrees with rosbags on the added topics."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    report, outs, _, _ = replays["mcap"]
+    n_cloud = 0
+    log_times = set()
+    with outs["mcap"].open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, decoded in reader.iter_decoded_messages():
+            if channel.topic.startswith("/virdo_est/") and "PointCloud2" in _schema.name:
+                n_cloud += 1
+                log_times.add(message.log_time)
+                assert decoded.header.frame_id == report.object_frame
+                names = [f.name for f in decoded.fields]
+                assert {"x", "y", "z"} <= set(names)
+                assert any("deflection" in n for n in names)
+    assert n_cloud == report.frames
+    assert len(log_times) == report.frames
+
+
+def test_rrd_read_back_with_rerun(replays: dict[str, Any]) -> None:
+    from rerun.chunk import RrdReader
+
+    _report, outs, _, _ = replays["mcap"]
+    reader = RrdReader(outs["rrd"])
+    entities = set(reader.store().schema().entity_paths())
+    for expected in ("/world/object/mesh", "/world/camera/depth", "/world/object/cloud", "/plots/latent"):
+        assert expected in entities, entities
+
+
+def test_reencoded_session_agrees_with_the_original(replays: dict[str, Any], sessions: dict[str, SessionInfo]) -> None:
+    """32FC1 metres instead of 16UC1 mm, other topic names, extra topics, 5 % of depth frames dropped, 2 ms jitter:
+    the estimates stay within tolerance of the original session's."""
+    orig, _, _, _ = replays["mcap"]
+    reenc, _, before, after = replays["reencoded"]
+    assert before == after
+    assert reenc.frames == sessions["reencoded"].depth_frames_written
+    assert reenc.frames < orig.frames or sessions["reencoded"].depth_frames_written == orig.frames
+    assert reenc.topics["depth"] == "/rig/depth/image"
+    assert reenc.topics["wrench"] == "/wrist/ft"
+    assert orig.accuracy is not None
+    assert reenc.accuracy is not None
+    tip_o = orig.accuracy["tip_deflection_err_m_mean"]
+    tip_r = reenc.accuracy["tip_deflection_err_m_mean"]
+    assert abs(tip_r - tip_o) < 2e-3 + 0.3 * tip_o
+    assert reenc.accuracy["cd_mean"] < 2.0 * orig.accuracy["cd_mean"] + 2e-4
+
+
+def test_interrupted_replay_leaves_no_output(sessions: dict[str, SessionInfo], tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    import replay.writeout as writeout
+
+    real = writeout.frame_output
+    calls = {"n": 0}
+
+    def failing(*args: Any, **kwargs: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(writeout, "frame_output", failing)
+    info = sessions["mcap"]
+    before = _digest(info.log_path)
+    outs = [tmp_path / "x.rrd", tmp_path / "x.mcap", tmp_path / "x.json"]
+    with pytest.raises(KeyboardInterrupt):
+        replay_log(
+            info.log_path,
+            ReplayOptions(model=MODEL, rrd=outs[0], mcap=outs[1], json_report=outs[2], progress=False, max_frames=8),
+        )
+    assert calls["n"] == 5
+    assert not any(p.exists() for p in outs)
+    assert list(tmp_path.iterdir()) == [], "temporary files were left behind"
+    assert _digest(info.log_path) == before
+
+
+def test_cli_replay_bad_input_is_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    result = CliRunner().invoke(main, ["replay", str(bad), "--quiet"])
+    assert result.exit_code == 1
+    assert "Traceback" not in result.output
+    assert result.output.strip().startswith("error:")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_unknown_object_is_a_clear_error(sessions: dict[str, SessionInfo]) -> None:
+    with pytest.raises(ReplayError, match="--object 'no_such_tool'"):
+        replay_log(sessions["mcap"].log_path, ReplayOptions(model=MODEL, object_name="no_such_tool", progress=False))
