@@ -586,6 +586,10 @@ class Estimator:
                 force = res.c[k:].copy()
             if res is not None and not res.ok:
                 reason = f"solve {res.status.value}: {res.message}".rstrip(": ")
+        if force is None and self._last_force is not None:  # the joint estimate failed: hold the last force
+            force, source = self._last_force.copy(), "held"
+        elif force is None:
+            source = "none"
         ok = res is not None and res.ok and bool(np.all(np.isfinite(res.covariance)))
         if res is not None and res.ok and not ok:
             reason = "solve gave no finite covariance"
@@ -622,9 +626,12 @@ class Estimator:
             reason = "no usable force: held the last one" if source == "held" else "no force yet: mean force"
         if c_used is None or force is None or len(x) == 0:
             residual = float("nan")
-        elif prob is not None:  # first order from the solve's last linearisation (c moved by < its std)
+        elif prob is not None:
             v = np.r_[c_used, force] if prob.estimate_force else np.asarray(c_used)
-            residual = prob.residual_near(v)
+            if status is EstimateStatus.OK:  # first order from the solve's last linearisation (c moved < 1 std)
+                residual = prob.residual_near(v)
+            else:
+                residual = float(np.abs(prob.evaluate(v)[: prob.num_data]).mean())
         else:
             residual = self._residual(x, c_used, force)
         est = self._make(
