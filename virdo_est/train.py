@@ -55,6 +55,7 @@ from virdo_est.model.virdo import ObjectInfo, VirdoModel
 CHECKPOINT_FORMAT = "virdo-est-checkpoint"
 CHECKPOINT_VERSION = 1
 STAGES: tuple[str, ...] = ("nominal", "deform")
+MAX_NEAR_FRACTION = 0.3
 CPU_SDF_WEIGHT = 1e5
 """On-surface weight of the shipped CPU schedules. The public 6e6 (200× the off-surface weight) drives short
 schedules into the trivial s ≡ 0 minimum (measured on the analytic sphere/box: off-surface L1 stays 0.20
@@ -434,14 +435,18 @@ def deform_loss(
 
 def reconstruction_cd(
     sdf_fn: Callable[[Tensor], Tensor], truth: np.ndarray, *, resolution: int, max_points: int,
-    rng: np.random.Generator,
+    rng: np.random.Generator, inside_points: np.ndarray | None = None,
 ) -> float:
     """Bidirectional mean-squared CD (normalised units²) between the marching-cubes vertices of ``sdf_fn``
     on a ``resolution``³ grid over [−1, 1]³ and ``truth`` (S, 3); ``inf`` when the zero level set is empty.
 
     sdf_fn maps points (1, N, 3) → SDF (1, N). The grid is evaluated coarse-to-fine near the surface
     (:func:`virdo_est.meshing.reconstruct`), so thin tools (a few hundredths thick in normalised units) get
-    the fine resolution they need at a fraction of R³ evaluations.
+    the fine resolution they need at a fraction of R³ evaluations. ``inside_points`` (K, 3), points known
+    to be inside the true shape: if the SDF is positive at all of them the shape has not formed yet and
+    ``inf`` is returned without meshing. Likewise when more than :data:`MAX_NEAR_FRACTION` of a 33³ grid
+    lies within one coarse cell diagonal of the zero level (an untrained SDF is near 0 everywhere, which
+    would make the narrow band refine the whole grid; a distance-like field of a tool has a few %).
     """
     from virdo_est.meshing import GridConfig, reconstruct
 
@@ -449,6 +454,13 @@ def reconstruction_cd(
         with torch.no_grad():
             return sdf_fn(torch.from_numpy(np.ascontiguousarray(points, np.float32))[None])[0].numpy()
 
+    if inside_points is not None and len(inside_points) and not (numpy_sdf(inside_points) < 0).any():
+        return math.inf
+    axis = np.linspace(-1.0, 1.0, 33, dtype=np.float32)
+    coarse = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    near = float(np.mean(np.abs(numpy_sdf(coarse)) < 2.0 * np.sqrt(3.0) / 32))
+    if near > MAX_NEAR_FRACTION:
+        return math.inf
     mesh, _ = reconstruct(numpy_sdf, GridConfig(resolution=resolution))
     verts = mesh.vertices.astype(np.float64)
     if len(verts) == 0:
@@ -466,6 +478,10 @@ def _spread(items: Sequence[Scene], k: int) -> list[Scene]:
         return list(items)
     idx = np.linspace(0, len(items) - 1, k).round().astype(int)
     return [items[i] for i in idx]
+
+
+def _inside(scene: Scene) -> np.ndarray:
+    return scene.query_points[scene.query_sdf < 0]
 
 
 def _nominal_fn(model: VirdoModel, theta_o: HypoParams, x: Tensor) -> Tensor:
@@ -488,7 +504,7 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                 theta_o = model.object_params([scene.object_index])
             fn = functools.partial(_nominal_fn, model, theta_o)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
-                                         max_points=vc.max_points, rng=rng))
+                                         max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     else:
         for scene in _spread(data.val or data.train, vc.max_scenes):
             obj = [scene.object_index]
@@ -499,7 +515,7 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                 theta_d = model.deform_params(model.force_code(c, u), obj)
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
-                                         max_points=vc.max_points, rng=rng))
+                                         max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     model.train()
     return float(np.mean(cds)) if cds else math.nan
 

@@ -355,3 +355,13 @@ def test_validation_cd_oracle_on_spheres() -> None:
     assert math.isfinite(plate(128))
     assert reconstruction_cd(lambda x: x.norm(dim=-1) + 1.0, truth, resolution=16, max_points=100,
                              rng=rng) == math.inf
+    # the "not formed yet" gate: positive at every known-inside point → inf (without meshing); a sphere
+    # that does contain them passes the gate
+    inside = rng.uniform(-0.2, 0.2, size=(50, 3)).astype(np.float32)
+    assert reconstruction_cd(lambda x: x.norm(dim=-1) + 1e-3, truth, resolution=64, max_points=100, rng=rng,
+                             inside_points=inside) == math.inf
+    assert math.isfinite(reconstruction_cd(lambda x: x.norm(dim=-1) - 0.5, truth, resolution=64,
+                                           max_points=100, rng=rng, inside_points=inside))
+    # a field that is flat near 0 (an untrained model) is "not formed" even though it changes sign
+    assert reconstruction_cd(lambda x: 1e-3 * (x.norm(dim=-1) - 0.5), truth, resolution=64, max_points=100,
+                             rng=rng) == math.inf
