@@ -410,6 +410,7 @@ def evaluate(
     config: EvaluateConfig | None = None,
     progress: bool = False,
     objects: Iterable[str] | None = None,
+    bcs: Iterable[tuple[str, int]] | None = None,
 ) -> EvaluationResult:
     """Table I metrics of ``model`` on the ``split`` of ``dataset`` (see the module docstring).
 
@@ -421,6 +422,7 @@ def evaluate(
         config: the rest of the settings (:class:`EvaluateConfig`).
         progress: show a tqdm bar on stderr.
         objects: restrict to these object names (default: all of the dataset's).
+        bcs: restrict the deformed block to these ``(object, bc)`` pairs of the split (default: all).
 
     Raises:
         ConfigError: a bad split, resolution or setting. DatasetError: a missing/invalid array, an object the
@@ -442,8 +444,13 @@ def evaluate(
             raise DatasetError(f"evaluate: the dataset has no object named {sorted(unknown)[0]!r}")
     chosen = [o for o in all_objects if wanted is None or o.name in wanted]
     by_name = {o.name: o for o in chosen}
-    bcs = [b for b in ds.bcs if b.split == split and b.object in by_name]
-    if not bcs:
+    wanted_bcs = None if bcs is None else {(str(o), int(n)) for o, n in bcs}
+    split_bcs = [
+        b
+        for b in ds.bcs
+        if b.split == split and b.object in by_name and (wanted_bcs is None or (b.object, int(b.bc)) in wanted_bcs)
+    ]
+    if not split_bcs:
         raise DatasetError(f"evaluate: the dataset has no BC in the {split!r} split")
     indices = {}
     for o in chosen:
@@ -453,7 +460,7 @@ def evaluate(
     from tqdm import tqdm
 
     t_start = time.perf_counter()
-    bar = tqdm(total=len(chosen) + len(bcs), desc=f"evaluate {split}", unit="shape", disable=not progress)
+    bar = tqdm(total=len(chosen) + len(split_bcs), desc=f"evaluate {split}", unit="shape", disable=not progress)
     per_object: list[ShapeResult] = []
     per_bc: list[ShapeResult] = []
     with torch.no_grad():
@@ -485,7 +492,7 @@ def evaluate(
                 )
             )
             bar.update(1)
-        for bc in bcs:
+        for bc in split_bcs:
             obj = by_name[bc.object]
             idx = indices[obj.name]
             where = f"dataset object {obj.name!r} bc {bc.bc}"

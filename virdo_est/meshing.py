@@ -10,7 +10,7 @@ Narrow-band evaluation (the default, :class:`GridConfig.narrow_band`): the grid 
 The coarsest level (stride ``S = 2^L`` fine cells, at least ``coarse_cells`` cells per axis) is evaluated
 everywhere; at each finer level (stride halves) only the cells whose parent cell was *near the surface* are
 evaluated, where near means the corners change sign or one corner has ``|s| < band_margin · cell diagonal``.
-Everywhere else the values are trilinear interpolations of the coarser level (correct sign, approximate
+Everywhere else a value is copied from a corner of the coarser cell it lies in (correct sign, approximate
 magnitude), so marching cubes sees exact values in every fine cell the surface can cross. This is exact for
 any SDF whose Lipschitz constant is below ``2 · band_margin`` (a true distance field has constant 1; the
 default margin 1.0 allows 2): every point of a cell is within half a diagonal of a corner, so a cell whose
@@ -70,8 +70,9 @@ class GridConfig:
     """Lower grid bound on every axis, normalised units."""
     hi: float = 1.0
     """Upper grid bound on every axis, normalised units."""
-    chunk_points: int = 1 << 17
-    """Points per SDF call (memory vs call overhead)."""
+    chunk_points: int = 1 << 14
+    """Points per SDF call. Small enough that a hypo-network's activations stay in cache: 16k points ran an
+    H=96 MLP 2.4× faster per point than 131k on this CPU."""
     narrow_band: bool = True
     """Evaluate coarse to fine, only near the surface (see the module docstring); False: every grid point."""
     coarse_cells: int = 32
@@ -189,24 +190,33 @@ def _eval_indices(sdf: SdfFn, idx: tuple[np.ndarray, ...], *, lo: float, step: f
 
 
 def _upsample2(v: np.ndarray) -> np.ndarray:
-    """Trilinear ×2 refinement: (n, n, n) → (2n − 1, 2n − 1, 2n − 1), the old samples at even indices."""
-    for axis in range(3):
-        v = np.moveaxis(v, axis, 0)
-        out = np.empty((2 * v.shape[0] - 1, *v.shape[1:]), dtype=v.dtype)
-        out[::2] = v
-        out[1::2] = 0.5 * (v[:-1] + v[1:])
-        v = np.moveaxis(out, 0, axis)
-    return np.ascontiguousarray(v)
+    """×2 refinement (n, n, n) → (2n − 1)³ by nearest-lower fill: fine index i takes coarse index i // 2.
+
+    The old samples land on the even indices. Every other fine value lies in a coarse cell and takes one of
+    its corners' values, so inside a coarse cell whose corners share a sign the fill keeps that sign — all
+    that marching cubes needs where the narrow band does not evaluate. One allocation, eight strided copies.
+    """
+    n = v.shape[0]
+    out = np.empty((2 * n - 1,) * 3, dtype=v.dtype)
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                out[a::2, b::2, c::2] = v[: n - a, : n - b, : n - c]
+    return out
 
 
-def _corners(v: np.ndarray) -> list[np.ndarray]:
-    m = v.shape[0] - 1
-    return [v[a : a + m, b : b + m, c : c + m] for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+_CORNERS = np.array([(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.int64)
+# the 19 points of a refined cell (offsets 0..2 in fine units) that are not corners of the coarse cell
+_NEW_POINTS = np.array(
+    [(a, b, c) for a in range(3) for b in range(3) for c in range(3) if (a % 2, b % 2, c % 2) != (0, 0, 0)],
+    dtype=np.int64,
+)
 
 
 def _near_cells(v: np.ndarray, band: float) -> np.ndarray:
     """(n−1)³ bool: cells whose 8 corners change sign or include one with |s| < band."""
-    cs = _corners(v)
+    m = v.shape[0] - 1
+    cs = [v[a : a + m, b : b + m, c : c + m] for a, b, c in _CORNERS]
     mn = cs[0].copy()
     mx = cs[0].copy()
     mabs = np.abs(cs[0])
@@ -217,15 +227,10 @@ def _near_cells(v: np.ndarray, band: float) -> np.ndarray:
     return ((mn <= 0) & (mx >= 0)) | (mabs < band)
 
 
-def _cells_to_points(cells: np.ndarray) -> np.ndarray:
-    """(m, m, m) bool cells → (m+1)³ bool points: a point is set when any cell touching it is."""
-    m = cells.shape[0]
-    pts = np.zeros((m + 1,) * 3, dtype=bool)
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                pts[a : a + m, b : b + m, c : c + m] |= cells
-    return pts
+def _near_listed(v: np.ndarray, cells: np.ndarray, band: float) -> np.ndarray:
+    """The same test for the listed cells only: cells (K, 3) int lower-corner indices → (K,) bool."""
+    vals = np.stack([v[cells[:, 0] + a, cells[:, 1] + b, cells[:, 2] + c] for a, b, c in _CORNERS], axis=1)
+    return ((vals.min(axis=1) <= 0) & (vals.max(axis=1) >= 0)) | (np.abs(vals).min(axis=1) < band)
 
 
 def evaluate_sdf_grid(sdf: SdfFn, config: GridConfig | None = None, **overrides: Any) -> SdfGrid:
@@ -240,7 +245,7 @@ def evaluate_sdf_grid(sdf: SdfFn, config: GridConfig | None = None, **overrides:
     R, h, lo = cfg.resolution, cfg.spacing, cfg.lo
     stride = 1
     if cfg.narrow_band:
-        while (R - 1) / (stride * 2) >= cfg.coarse_cells:
+        while math.ceil((R - 1) / (stride * 2)) >= cfg.coarse_cells:
             stride *= 2
     if stride == 1:
         axis = np.arange(R)
@@ -254,19 +259,23 @@ def evaluate_sdf_grid(sdf: SdfFn, config: GridConfig | None = None, **overrides:
     idx = tuple(a.reshape(-1) for a in np.meshgrid(axis, axis, axis, indexing="ij"))
     v = _eval_indices(sdf, idx, lo=lo, step=stride * h, chunk=cfg.chunk_points).reshape((n_top + 1,) * 3)
     n_eval = v.size
-    near = _near_cells(v, cfg.band_margin * math.sqrt(3.0) * stride * h)
+    cells = np.argwhere(_near_cells(v, cfg.band_margin * math.sqrt(3.0) * stride * h))  # (K, 3) near cells
     s = stride
-    while s > 1:
+    while s > 1 and len(cells):
         s //= 2
         v = _upsample2(v)
-        parent = near.repeat(2, axis=0).repeat(2, axis=1).repeat(2, axis=2)
-        todo = _cells_to_points(parent)
-        todo[::2, ::2, ::2] = False  # the coarser level's samples: exact already where they matter
-        sel = np.nonzero(todo)
+        # every point of a near cell, on the finer level, that the coarser level did not sample
+        pts = (2 * cells[:, None, :] + _NEW_POINTS[None, :, :]).reshape(-1, 3)
+        lin = np.unique(np.ravel_multi_index((pts[:, 0], pts[:, 1], pts[:, 2]), v.shape))
+        sel = np.unravel_index(lin, v.shape)
         v[sel] = _eval_indices(sdf, sel, lo=lo, step=s * h, chunk=cfg.chunk_points)
-        n_eval += len(sel[0])
+        n_eval += len(lin)
         if s > 1:
-            near = parent & _near_cells(v, cfg.band_margin * math.sqrt(3.0) * s * h)
+            children = (2 * cells[:, None, :] + _CORNERS[None, :, :]).reshape(-1, 3)
+            cells = children[_near_listed(v, children, cfg.band_margin * math.sqrt(3.0) * s * h)]
+    while s > 1:  # no cell was near the surface: finish the fill (the grid has no zero crossing)
+        s //= 2
+        v = _upsample2(v)
     values = np.ascontiguousarray(v[:R, :R, :R])
     return SdfGrid(values=values, origin=lo, spacing=h, n_evaluated=int(n_eval))
 

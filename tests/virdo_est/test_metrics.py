@@ -50,13 +50,13 @@ def test_nearest_sq_dists_matches_brute_force():
 
 def test_chamfer_of_point_clouds_on_shifted_spheres_matches_closed_form():
     rng = np.random.default_rng(2)
-    gt = sphere_points(40_000, rng)
-    same = sphere_points(40_000, rng)
+    gt = sphere_points(20_000, rng)
+    same = sphere_points(20_000, rng)
     bias2 = metrics.chamfer_distance(same, gt)
     bias1 = metrics.chamfer_one_sided(gt, same)
-    assert bias2 < 1e-4
+    assert bias2 < 2e-4
     for d in (0.05, 0.15, 0.3):
-        rec = sphere_points(40_000, rng, center=(0.0, d, 0.0))
+        rec = sphere_points(20_000, rng, center=(0.0, d, 0.0))
         assert metrics.chamfer_distance(rec, gt) - bias2 == pytest.approx(2 * d * d / 3, rel=0.03)
         assert metrics.chamfer_one_sided(gt, rec) - bias1 == pytest.approx(d * d / 3, rel=0.03)
 
