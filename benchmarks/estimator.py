@@ -66,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=400, help="observed points per solve")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--process-noise", type=float, default=None, help="filter q (latent units / sqrt(s))")
-    ap.add_argument("--prior", choices=["dataset", "broad"], default="dataset",
-                    help="latent prior of the LM variants: the training codes' statistics, or N(0, 2²)")
+    ap.add_argument("--prior", choices=["dataset", "broad"], default="broad",
+                    help="latent prior of the LM variants: N(0, 2²) (the Estimator's default) or the training codes' "
+                    "statistics (latent_prior_from_dataset)")
     ap.add_argument("--skip-adam", action="store_true", help="leave out the (slow) baseline (a)")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     ap.add_argument("--seed", type=int, default=0)
