@@ -279,3 +279,31 @@ def test_free_space_samples_lie_on_the_camera_rays(model: VirdoModel) -> None:
     with pytest.raises(VirdoError, match="camera_origin_m"):
         est.step(seq[1].points_m, seq[1].force_N, seq[1].t_ns, camera_origin_m=[0.0, np.nan, 0.0])
     json.dumps(cfg.to_dict())  # the resolved config is JSON-ready (saved next to outputs)
+
+
+def test_marching_cubes_mesh_on_request_lies_on_the_deformed_zero_level(model: VirdoModel) -> None:
+    rng = np.random.default_rng(7)
+    seq = model_sequence(model, "ball", smooth_codes(1, rng), U[None], n_points=200, rng=rng)
+    est = Estimator(model, object="ball")
+    e = est.step(seq[0].points_m, seq[0].force_N, seq[0].t_ns)
+    V, F = est.marching_cubes_mesh(e, resolution=40)
+    assert len(V) > 100
+    assert F.dtype == np.int32
+    assert F.max() < len(V)
+    info = model.objects[0]
+    with torch.no_grad():
+        theta_d = model.deform_params_from_contact(
+            torch.as_tensor(e.latent, dtype=torch.float32)[None], torch.as_tensor(e.force_N, dtype=torch.float32)[None],
+            [0],
+        )
+        s = model.sdf_deformed(torch.as_tensor(info.to_normalised(V))[None], est.theta_o, theta_d)[0].numpy()
+    assert np.abs(s).max() < 2.0 / 39  # within a grid cell of the zero level set
+    # and it agrees with the fixed-topology mesh of the same estimate (both are the deformed shape)
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(e.vertices_m.astype(np.float32)), o3d.core.Tensor(e.faces.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(V.astype(np.float32))).numpy()
+    assert np.median(d) < 0.03 * info.scale_m  # the icosphere's facets are ~1.5 % off a round surface
+    with pytest.raises(VirdoError, match="no latent"):
+        est.marching_cubes_mesh(Estimator(model, object="ball").step(np.zeros((0, 3)), U, 0))
