@@ -42,6 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from virdo_est.errors import ConfigError, VirdoError
 from virdo_est.filter import FilterConfig, FilterStatus, LatentFilter
@@ -366,6 +367,7 @@ class Estimator:
         self._last_cov: np.ndarray | None = None
         self._last_force: np.ndarray | None = None
         self._last_vertices: np.ndarray | None = None
+        self._last_jinv: Tensor | None = None
 
     # --------------------------------------------------------------------------------------- helpers
     def _prepare_points(self, points_m: Any, index: int) -> np.ndarray:
@@ -468,20 +470,26 @@ class Estimator:
             converged = False
             r = x + hypo_forward(x, theta_d) - p
             rn = float(r.norm(dim=-1).max())
+            # chord Newton: reuse the previous frame's (I + ∂D/∂x)⁻¹ while it contracts well, refresh otherwise
+            Jinv = self._last_jinv if init is not None else None
+            fresh = False
             for _ in range(cfg.max_iter):
                 if rn <= cfg.tol:
                     converged = True
                     break
-                _, dd = hypo_forward_tangent(x, theta_d, dx=self._tangents)  # (3, 1, V, 3): ∂D/∂x_j
-                J = self._eye3 + dd.permute(1, 2, 3, 0)
-                step = torch.linalg.solve(J, r.unsqueeze(-1)).squeeze(-1)
-                step = torch.where(torch.isfinite(step).all(dim=-1, keepdim=True), step, r)
+                if Jinv is None or Jinv.shape[1] != x.shape[1]:
+                    Jinv, fresh = self._inverse_jacobian(x, theta_d), True
+                step = (Jinv @ r.unsqueeze(-1)).squeeze(-1)
                 x_new = x - step
                 r_new = x_new + hypo_forward(x_new, theta_d) - p
                 rn_new = float(r_new.norm(dim=-1).max())
-                if not rn_new < rn:  # not contracting: hand over to the model's damped float64 solve
+                if rn_new < (0.5 if not fresh else 1.0) * rn:
+                    x, r, rn = x_new, r_new, rn_new
+                    continue
+                if fresh:  # even a fresh Newton step does not contract: the model's damped float64 solve
                     break
-                x, r, rn = x_new, r_new, rn_new
+                Jinv = None  # a stale Jacobian: refresh and retry
+            self._last_jinv = Jinv
             if rn <= cfg.tol:
                 converged = True
             if not converged:
@@ -489,6 +497,14 @@ class Estimator:
                 converged = bool(report.converged)
         verts_m = self.info.to_metres(x[0].numpy())
         return verts_m, verts_m - self.nominal_m, converged
+
+    def _inverse_jacobian(self, x: Tensor, theta_d: HypoParams) -> Tensor:
+        """(1, V, 3, 3) inverses of I + ∂D/∂x at x (1, V, 3); identity where singular."""
+        _, dd = hypo_forward_tangent(x, theta_d, dx=self._tangents)  # (3, 1, V, 3): column j = ∂D/∂x_j
+        J = self._eye3 + dd.permute(1, 2, 3, 0)
+        Jinv = torch.linalg.inv(J)
+        bad = ~torch.isfinite(Jinv).all(dim=-1).all(dim=-1)
+        return torch.where(bad[..., None, None], self._eye3.expand_as(Jinv), Jinv)
 
     def _residual(self, x: np.ndarray, c: np.ndarray, force: np.ndarray | None) -> float:
         if len(x) == 0 or force is None or not np.all(np.isfinite(c)):

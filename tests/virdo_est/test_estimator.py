@@ -249,6 +249,20 @@ def test_shape_matches_the_models_deformed_positions_from_any_start(model: Virdo
     assert np.abs(cold - ref_m).max() < tol_m
     assert np.abs(warm - ref_m).max() < tol_m
     assert np.allclose(defl, cold - est.nominal_m)
+    # the next frame (c moved a little): the previous frame's Jacobian is reused (chord steps), same answer
+    c2 = c + rng.normal(0, 0.02, K)
+    with torch.no_grad():
+        theta_2 = model.deform_params_from_contact(
+            torch.as_tensor(c2, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
+        )
+        ref2, _ = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_2, tol=1e-7)
+    ref2_m = model.objects[0].to_metres(ref2[0].numpy())
+    assert np.abs(ref2_m - ref_m).max() > 10 * tol_m
+    stale = est._last_jinv
+    assert stale is not None
+    nxt, _, ok3 = est.shape_from_latent(c2, U, init=warm)
+    assert ok3
+    assert np.abs(nxt - ref2_m).max() < tol_m
 
 
 def test_free_space_samples_lie_on_the_camera_rays(model: VirdoModel) -> None:
