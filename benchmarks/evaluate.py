@@ -7,7 +7,7 @@ Usage::
 
 Prints the machine, the evaluation's total and per-shape wall time, the SDF evaluations spent on the grids
 against the full ``R³`` per shape, and — the baseline in the same run — the same shape(s) evaluated on the
-full grid (``--compare-full N`` shapes: time ratio and the CD difference, which should be 0).
+full grid (``--compare-full N`` deformed shapes: the time ratio, and whether the mesh is identical).
 The issue's target: the test split (6 objects × 4 BCs) at resolution 256 in ≤ 5 min on 2 cores.
 """
 
@@ -19,8 +19,8 @@ import os
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 
 def machine() -> dict[str, object]:
@@ -44,6 +44,58 @@ def machine() -> dict[str, object]:
     }
 
 
+def full_grid_baseline(model: Any, ds: Any, res: Any, args: argparse.Namespace) -> dict[str, object]:
+    """The baseline, same run: the first N deformed shapes meshed on the full grid vs the narrow band."""
+    import numpy as np
+    import torch
+
+    from virdo_est.meshing import GridConfig, evaluate_sdf_grid, marching_cubes, torch_sdf
+    from virdo_est.metrics import chamfer_distance
+
+    rows = []
+    for r in res.per_bc[: args.compare_full]:
+        bc = next(b for b in ds.bcs if b.object == r.object and b.bc == r.bc)
+        arrays = bc.arrays()
+        idx = model.object_index(r.object)
+        with torch.no_grad():
+            theta_o = model.object_params(torch.tensor([idx]))
+            Q = torch.from_numpy(np.asarray(arrays["contact_points"], np.float32)).unsqueeze(0)
+            u = torch.from_numpy(np.asarray(arrays["reaction_N"], np.float32)).unsqueeze(0)
+            theta_d = model.deform_params(model.force_code(model.contact_feature(Q, None), u), torch.tensor([idx]))
+
+        def deformed(p: torch.Tensor, th_o: Any = theta_o, th_d: Any = theta_d) -> torch.Tensor:
+            return model.sdf_deformed(p.unsqueeze(0), th_o, th_d)[0]
+
+        fn = torch_sdf(deformed)
+        out = {}
+        for name, band in (("narrow_band", True), ("full", False)):
+            t = time.perf_counter()
+            grid = evaluate_sdf_grid(fn, GridConfig(resolution=args.resolution, narrow_band=band))
+            mesh = marching_cubes(grid)
+            out[name] = (time.perf_counter() - t, grid.n_evaluated, mesh)
+        (tb, nb, mb), (tf, nf, mf) = out["narrow_band"], out["full"]
+        same = len(mb.faces) == len(mf.faces) and bool(np.array_equal(mb.faces, mf.faces))
+        d_cd = 0.0 if same or mb.is_empty or mf.is_empty else chamfer_distance(mb.vertices, mf.vertices)
+        print(
+            f"full-grid baseline, {r.object} bc {r.bc}: full {tf:.1f} s ({nf:,} evals) vs narrow band "
+            f"{tb:.1f} s ({nb:,}) = {tf / max(tb, 1e-9):.1f}× faster; identical mesh: {same}"
+            + ("" if same else f" (CD between the two meshes {d_cd:.2e})")
+        )
+        rows.append(
+            {
+                "object": r.object,
+                "bc": r.bc,
+                "full_s": round(tf, 2),
+                "narrow_band_s": round(tb, 2),
+                "full_evaluations": nf,
+                "narrow_band_evaluations": nb,
+                "identical_mesh": same,
+                "cd_between_meshes": d_cd,
+            }
+        )
+    return {"shapes": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default="default", help="model file or 'default'")
@@ -57,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from virdo_est.dataset import load_dataset
-    from virdo_est.evaluate import EvaluateConfig, evaluate
+    from virdo_est.evaluate import evaluate
     from virdo_est.model import load_model
 
     if "OMP_NUM_THREADS" not in os.environ:
@@ -102,36 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         "metrics": res.to_json_dict(),
     }
     if args.compare_full > 0:
-        # The baseline, same run: the first N deformed shapes on the full grid.
-        keep = res.per_bc[: args.compare_full]
-        names = sorted({r.object for r in keep})
-        full_cfg = EvaluateConfig()
-        full_cfg = replace(full_cfg, grid=replace(full_cfg.grid, narrow_band=False))
-        t1 = time.perf_counter()
-        full = evaluate(
-            model,
-            ds,
-            args.split,
-            args.resolution,
-            config=full_cfg,
-            objects=names,
-            bcs=[(r.object, int(r.bc or 0)) for r in keep],
-        )
-        full_s = sum(r.seconds for r in full.per_bc)
-        band_s = sum(r.seconds for r in keep)
-        d_cd = [abs((a.metrics.cd or 0.0) - (b.metrics.cd or 0.0)) for a, b in zip(keep, full.per_bc, strict=False)]
-        print(
-            f"full-grid baseline on {len(full.per_bc)} deformed shape(s): {full_s:.1f} s vs narrow band "
-            f"{band_s:.1f} s = {full_s / max(band_s, 1e-9):.1f}× faster; |ΔCD| max {max(d_cd):.3e} "
-            f"(wall {time.perf_counter() - t1:.1f} s incl. nominal shapes)"
-        )
-        figures["full_grid_baseline"] = {
-            "shapes": len(full.per_bc),
-            "full_s": round(full_s, 2),
-            "narrow_band_s": round(band_s, 2),
-            "speedup": round(full_s / max(band_s, 1e-9), 2),
-            "max_abs_cd_difference": max(d_cd),
-        }
+        figures["full_grid_baseline"] = full_grid_baseline(model, ds, res, args)
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0

@@ -129,8 +129,10 @@ class EvaluateConfig:
     """Residual tolerance of ``deformed_positions`` (normalised units)."""
     correspondence_max_iter: int = 50
     """Newton iterations of ``deformed_positions``."""
-    normalisation_rtol: float = 1e-4
-    """Largest relative difference allowed between the model's and the dataset's center_m / scale_m."""
+    normalisation_rtol: float = 1e-3
+    """Largest difference allowed between the model's and the dataset's center_m / scale_m, as a fraction of
+    scale_m (the metrics use the dataset's frame; 1e-3 biases a CD by < 1e-6 normalised units², and admits
+    the ~3e-4 the spoon's centre moves between the quick and the full mesh)."""
 
     def __post_init__(self) -> None:
         if self.n_recon_points < 1:
