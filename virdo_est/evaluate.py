@@ -646,7 +646,7 @@ def interpolate(
     out_dir: str | os.PathLike[str],
     steps: int = 5,
     t_range: tuple[float, float] = (-0.5, 1.5),
-    resolution: int = 128,
+    resolution: int = 192,
     grid: GridConfig | None = None,
 ) -> InterpolationResult:
     """Decode force codes blended between BCs ``a`` and ``b`` (``"OBJECT:N"``) of one object.

@@ -23,7 +23,7 @@ import click
     "--resolution",
     type=click.IntRange(min=8, max=2048),
     default=None,
-    help="SDF grid samples per axis [default: 256 for metrics, 128 with --interpolate; the paper: 400].",
+    help="SDF grid samples per axis [default: 256 for metrics, 192 with --interpolate; the paper: 400].",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
 @click.option(
@@ -86,7 +86,7 @@ def command(
             interp[1],
             out_dir=out_dir or Path("interpolation"),
             steps=steps,
-            resolution=resolution or 128,
+            resolution=resolution or 192,
             grid=grid,
         )
         if as_json:
