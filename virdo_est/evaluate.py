@@ -747,7 +747,7 @@ def render_orthographic(
     a0, a1, ad, sign = (0, 2, 1, 1.0) if view == "side" else (0, 1, 2, -1.0)
     span = max(size[a0], size[a1]) * 1.05
     w = pixels
-    h = max(8, round(pixels * size[a1] * 1.05 / span))
+    h = max(round(0.3 * pixels), round(pixels * size[a1] * 1.05 / span))  # a thin tool still gets a readable panel
     img = np.ones((h, w), np.float32)
     if mesh.is_empty:
         return img
