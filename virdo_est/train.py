@@ -56,10 +56,13 @@ CHECKPOINT_FORMAT = "virdo-est-checkpoint"
 CHECKPOINT_VERSION = 1
 STAGES: tuple[str, ...] = ("nominal", "deform")
 MAX_NEAR_FRACTION = 0.3
-CPU_SDF_WEIGHT = 1e5
-"""On-surface weight of the shipped CPU schedules. The public 6e6 (200× the off-surface weight) drives short
-schedules into the trivial s ≡ 0 minimum (measured on the analytic sphere/box: off-surface L1 stays 0.20
-after 600 steps at 6e6, reaches 0.015–0.025 at 1e5, for H = 32 and H = 96)."""
+CPU_SDF_WEIGHT = 3e4
+"""On-surface weight of the shipped CPU schedules (equal to the off-surface weight k_inter). The public 6e6
+(200× k_inter) drives short schedules into the trivial s ≈ 0 minimum. Measured, 300–600 Adam steps at lr
+1e-3: analytic sphere/box (H = 32, 96) off-surface L1 stays 0.20 at 6e6, reaches 0.015–0.025 at 1e5; the
+built-in tools (cpu profile, quick dataset, whose off-surface samples are mostly near the surface) stay at
+the s ≈ 0 minimum even at 1e5 (off L1 0.048 after 400 steps) and learn at 3e4 (0.010 after 300 steps,
+83 % of inside points predicted inside)."""
 
 
 # ---------------------------------------------------------------------------------------------- data

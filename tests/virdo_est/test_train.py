@@ -50,6 +50,8 @@ def smoke_config(*, nominal_epochs: int = 600, deform_epochs: int = 60) -> Train
         pointnet=PointNetConfig(tnet_shared=(32, 64), tnet_fc=(32,)),
         profile_name="smoke",
     )
+    # on-surface weight 1e5: on these shapes it reaches a 10× lower on-surface error than the shipped 3e4
+    # (CPU_SDF_WEIGHT, chosen for the thin built-in tools); the test is about the training machinery
     losses = LossWeights(sdf=1e5)
     return TrainConfig(
         model=model,
