@@ -954,14 +954,27 @@ def train_dataset(
     quick: bool = False,
     progress: bool = True,
     config: TrainConfig | None = None,
+    minutes: float | None = None,
 ) -> TrainOutputs:
     """Train on a dataset directory and write the model plus, next to it, the loss curves (CSV + PNG), the
     resolved config (JSON) and the checkpoint (see :func:`output_paths`).
 
-    epochs: overrides both stages' maximum epochs (``--epochs``); quick: the ~1-minute schedule.
+    epochs: overrides both stages' maximum epochs (``--epochs``); quick: the ~1-minute schedule;
+    minutes: the total wall-time budget of both stages (``--minutes``), split between them in the profile's
+    proportion.
     """
     if config is None:
         config = TrainConfig.for_profile(profile, quick=quick)
+    if minutes is not None:
+        if not minutes > 0:
+            raise ConfigError(f"--minutes must be > 0, got {minutes}")
+        total = config.nominal.time_budget_s + config.deform.time_budget_s
+        share = config.nominal.time_budget_s / total if total > 0 else 0.25
+        config = dataclasses.replace(
+            config,
+            nominal=dataclasses.replace(config.nominal, time_budget_s=60.0 * minutes * share),
+            deform=dataclasses.replace(config.deform, time_budget_s=60.0 * minutes * (1.0 - share)),
+        )
     if epochs is not None:
         if epochs < 1:
             raise ConfigError(f"--epochs must be >= 1, got {epochs}")

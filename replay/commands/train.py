@@ -21,17 +21,19 @@ import click
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
               help="Network size and schedule: cpu (small, ≤ 60 min on 2 cores) or paper (the public sizes).")
 @click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
+@click.option("--minutes", type=float, default=None,
+              help="Total wall-time budget of both stages (default: the profile's, 55 min for cpu).")
 @click.option("--resume", is_flag=True, help="Continue from MODEL.ckpt.safetensors.")
 @click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(dataset: Path, out: Path, profile: str, epochs: int | None, resume: bool, quick: bool,
-            as_json: bool, no_progress: bool) -> None:
+def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, resume: bool,
+            quick: bool, as_json: bool, no_progress: bool) -> None:
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
     from virdo_est.train import train_dataset
 
     outputs = train_dataset(dataset, out, profile=profile, epochs=epochs, resume=resume, quick=quick,
-                            progress=not (no_progress or as_json))
+                            progress=not (no_progress or as_json), minutes=minutes)
     res = outputs.result
     summary = {
         "model": str(outputs.paths["model"]),

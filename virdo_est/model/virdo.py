@@ -99,6 +99,10 @@ class ForceModule(nn.Module):
         self.pointnet = PointNet(config.pointnet)
         self.fc1 = nn.Linear(self.pointnet.out_dim, config.contact_dim)
         self.fc2 = nn.Linear(config.contact_dim + 3, config.force_code_dim)
+        # c = ReLU(fc1(g)) has only k units: with PyTorch's symmetric bias init some start (and stay) dead,
+        # and the model then ignores where the contact is. A positive bias starts every unit active.
+        with torch.no_grad():
+            self.fc1.bias.fill_(0.5)
 
 
 class VirdoModel(nn.Module):
