@@ -24,6 +24,7 @@ _LAZY: dict[str, str] = {
     "Estimator": "virdo_est.estimator",
     "EstimatorConfig": "virdo_est.estimator",
     "ShapeEstimate": "virdo_est.estimator",
+    "latent_prior_from_dataset": "virdo_est.estimator",
 }
 
 __all__ = ["__version__", *_LAZY]
