@@ -17,10 +17,10 @@ fixture reaction ``u = -R_object_sensor @ f_contact``.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
@@ -43,6 +43,7 @@ from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreproces
 from replay.errors import ReplayError
 from replay.records import Frame
 from replay.topics import TopicOverrides
+from virdo_est.model.io import atomic_write
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -171,18 +172,6 @@ class ReplayReport:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return asdict(self)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -441,17 +430,12 @@ def write_png_report(results: list[FrameResult], path: Path, *, truth_path: Path
     axes[2].set_xlabel("time since first frame (s)")
     axes[2].legend(loc="upper right", ncol=min(4, latent.shape[1]))
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        fig.savefig(buf, format="png", dpi=100)
     finally:
         plt.close(fig)
+    atomic_write(path, buf.getvalue())
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -626,7 +610,7 @@ def replay_log(log_path: str | os.PathLike[str], options: ReplayOptions | None =
         options=_options_dict(opts),
     )
     if opts.json_report is not None:
-        _atomic_write_text(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")
+        atomic_write(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")
         outputs["json"] = str(opts.json_report)
     return report
 

@@ -30,10 +30,10 @@ per ``t``) and a JSON summary with the deflection of each code.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -53,6 +53,7 @@ from virdo_est.meshing import (
     write_ply,
 )
 from virdo_est.metrics import ShapeMetrics, correspondence_error, mean_metrics, shape_metrics
+from virdo_est.model.io import atomic_write
 
 if TYPE_CHECKING:
     import torch
@@ -554,18 +555,7 @@ def evaluate(
 
 def write_json(path: str | os.PathLike[str], data: Any) -> Path:
     """Write ``data`` as indented JSON, atomically (temp file in the same folder + ``os.replace``)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(data, indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 # --------------------------------------------------------------------------------------------- interpolate
@@ -804,15 +794,9 @@ def _render_strip(meshes: Sequence[SurfaceMesh], ts: Sequence[float], path: Path
                 ax.set_ylabel("side (x–z)" if view == "side" else "top (x–y)", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
+    buf = io.BytesIO()
     try:
-        fig.savefig(tmp, dpi=100)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        fig.savefig(buf, format="png", dpi=100)
     finally:
         plt.close(fig)
-    return path
+    return atomic_write(path, buf.getvalue())

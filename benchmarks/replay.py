@@ -1,0 +1,73 @@
+"""End-to-end replay benchmark: a simulated session replayed with a model, with and without RTS smoothing.
+
+Prints, in one run: end-to-end frames/s and real-time factor, the time split by stage (read, crop, solve, mesh,
+smooth, write), the accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
+mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS, and the machine.
+
+    python benchmarks/replay.py --frames 300 --object spatula --model default
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--object", default="spatula")
+    ap.add_argument("--model", default="default")
+    ap.add_argument("--format", default="mcap", choices=["mcap", "ros1", "ros2"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None, help="Folder for the session and outputs (default: a temp dir).")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from replay.pipeline import ReplayOptions, replay_log
+    from replay.simulate import SessionConfig, simulate_session
+
+    out = args.out or Path(tempfile.mkdtemp(prefix="virdo-bench-"))
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    info = simulate_session(
+        out / "session",
+        config=SessionConfig(object=args.object, frames=args.frames, seed=args.seed, format=args.format,
+                             overwrite=True),
+    )  # fmt: skip
+    sim_s = time.perf_counter() - t0
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads "
+          f"{args.threads}, load average {os.getloadavg()[0]:.2f}")
+    print(f"session: {info.frames} frames of {info.object} ({info.duration_s:.1f} s), simulated in {sim_s:.1f} s, "
+          f"{info.log_path}")
+    for smooth in ("none", "rts"):
+        rep = replay_log(
+            info.log_path,
+            ReplayOptions(model=args.model, object_name=args.object, smooth=smooth,  # type: ignore[arg-type]
+                          rrd=out / f"replay_{smooth}.rrd", mcap=out / f"replay_{smooth}.annotated.mcap",
+                          progress=False),
+        )  # fmt: skip
+        stages = ", ".join(f"{k} {v:.2f} s" for k, v in rep.stage_s.items())
+        print(f"\n--smooth {smooth}: {rep.frames} frames ({rep.frames_flagged} flagged) in {rep.wall_s:.1f} s: "
+              f"{rep.fps:.1f} frames/s, {rep.realtime_factor:.2f}x real time")
+        print(f"  stages: {stages}")
+        if rep.accuracy is not None:
+            a = rep.accuracy
+            print(f"  accuracy: cd_mean x1e3 {a['cd_mean'] * 1e3:.3f} (median {a['cd_median'] * 1e3:.3f}), "
+                  f"deflection error {a['deflection_err_m_mean'] * 1e3:.2f} mm, tip deflection error "
+                  f"{a['tip_deflection_err_m_mean'] * 1e3:.2f} mm (true tip deflection "
+                  f"{a['tip_deflection_m_mean'] * 1e3:.1f} mm on average)")
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\npeak RSS {peak_mb:.0f} MB (simulation and both replays in one process)")
+
+
+if __name__ == "__main__":
+    main()
