@@ -335,8 +335,9 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
     vertices), in the model's normalised frame (÷ ``scale_m``²);
     ``deflection_err_m_mean``: mean over frames and true surface vertices of ‖estimated − true deflection‖ (m),
     the estimate taken at the nominal vertex nearest each true vertex; ``tip_deflection_err_m_mean``: the same
-    at the tip vertex (m); ``tip_deflection_m_mean``: the mean true tip deflection (m), for scale. Flagged
-    frames are left out and counted in ``frames_compared``.
+    at the tip vertex (m); ``tip_deflection_m_mean``: the mean true tip deflection (m), for scale. Every frame
+    with an estimate is compared, flagged ones included (their estimate is the filter's prediction), and
+    ``frames_compared_flagged`` counts those.
     """
     from scipy.spatial import cKDTree
 
@@ -360,11 +361,13 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
     terr: list[float] = []
     tip_true: list[float] = []
     nn: NDArray[np.int64] | None = None
+    n_flagged = 0
     for r in results:
         est = r.estimate
         i = by_time.get(int(r.log_time_ns))
-        if i is None or est is None or bool(getattr(est, "flagged", False)):
+        if i is None or est is None:
             continue
+        n_flagged += int(bool(getattr(est, "flagged", False)))
         verts = np.asarray(est.vertices_m, dtype=np.float64)
         if nn is None:
             est_nominal = verts - np.asarray(est.deflection_m, dtype=np.float64)
@@ -380,6 +383,7 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
     return {
         "frames_compared": float(len(cds)),
+        "frames_compared_flagged": float(n_flagged),
         "cd_mean": float(np.mean(cds)),
         "cd_median": float(np.median(cds)),
         "deflection_err_m_mean": float(np.mean(derr)),

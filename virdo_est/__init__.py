@@ -27,7 +27,18 @@ _LAZY: dict[str, str] = {
     "latent_prior_from_dataset": "virdo_est.estimator",
 }
 
-__all__ = ["__version__", *_LAZY]
+__all__ = [  # noqa: RUF022 (the lazy names, in the order above)
+    "__version__",
+    "load_model",
+    "save_model",
+    "VirdoModel",
+    "ModelConfig",
+    "load_dataset",
+    "Estimator",
+    "EstimatorConfig",
+    "ShapeEstimate",
+    "latent_prior_from_dataset",
+]
 
 
 def __getattr__(name: str) -> Any:

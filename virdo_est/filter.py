@@ -44,12 +44,15 @@ class FilterConfig:
     """Run the filter (off: every frame uses the solver's estimate alone)."""
     motion: MotionModel = "random_walk"
     """``random_walk`` (state c) or ``constant_velocity`` (state [c ; ċ])."""
-    process_noise: float = 1.0
-    """q: random walk — std of the change of c per √s; constant velocity — std of ċ's change per √s."""
+    process_noise: float = 3.0
+    """q: random walk — std of the change of c per √s; constant velocity — std of ċ's change per √s.
+    Default from replays of simulated sessions with the shipped model (q ∈ {1, 3, 4} × inflation ∈ {1, 2, 4}):
+    q = 3 with inflation 2 gated no frame on the load ramps and gave the lowest deflection errors."""
     initial_rate_std: float = 1.0
     """Constant velocity: prior std of ċ (latent units per s) at (re)initialisation."""
-    measurement_inflation: float = 1.0
-    """R = inflation × the solver's covariance (> 1 when the model's residuals are correlated)."""
+    measurement_inflation: float = 2.0
+    """R = inflation × the solver's covariance (> 1 when the model's residuals are correlated; the Laplace
+    covariance of a ReLU network's SDF is too small by about 1.5–2×)."""
     min_measurement_std: float = 1e-3
     """Floor on R's standard deviations (latent units): an over-confident solve cannot freeze the filter."""
     gate_probability: float = 0.9999

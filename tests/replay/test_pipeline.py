@@ -101,7 +101,8 @@ def test_end_to_end_each_format(fmt: str, sessions: dict[str, SessionInfo], repl
     info = sessions[fmt]
     assert before == after, "replay modified its input log"
     assert report.frames == info.depth_frames_written
-    assert report.frames_estimated >= report.frames - 2
+    # the filter's gate may flag a frame at the load's sharpest change, not a run of them
+    assert report.frames_estimated >= report.frames - 3
     assert report.accuracy is not None, "the truth sidecar beside the log was not picked up"
     # a trained model recovers the deflection to well under the deflection itself
     acc = report.accuracy

@@ -63,7 +63,8 @@ def test_covariance_stays_spd_and_smoother_never_exceeds_filter(motion: str) -> 
 def test_filter_is_consistent_nees_near_dimension() -> None:
     rng = np.random.default_rng(2)
     truth, zs, Rs = _simulate(rng, 1500, q=0.8, r=0.05)
-    filt = LatentFilter(K, FilterConfig(process_noise=0.8, gate_probability=0.999999))
+    # the simulated R is exact here, so no inflation: the filter must then be consistent
+    filt = LatentFilter(K, FilterConfig(process_noise=0.8, measurement_inflation=1.0, gate_probability=0.999999))
     nees = []
     for t, (z, R) in enumerate(zip(zs, Rs, strict=True)):
         filt.step(z, R, t * DT_NS)
