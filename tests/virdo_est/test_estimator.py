@@ -100,6 +100,7 @@ def test_flagged_frames_do_not_stop_the_run(model: VirdoModel, monkeypatch: pyte
         return real_solve(problem, init=init)
 
     monkeypatch.setattr(est._solver, "solve", flaky)
+    monkeypatch.setattr(est, "_warm_solver", est._solver)  # warm-started frames go through the same solver
     out = est.run(frames)
     assert len(out) == 10
     statuses = [e.status for e in out]
