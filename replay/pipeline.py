@@ -298,7 +298,10 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
     times.crop += t2 - t1
 
     est = estimator.step(cloud, force_N, frame.stamp_ns)
-    times.solve += time.perf_counter() - t2
+    step_s = time.perf_counter() - t2
+    solve_s = min(step_s, float(getattr(est, "solve_time_s", step_s)))
+    times.solve += solve_s
+    times.mesh += step_s - solve_s  # the estimator's shape: the nominal mesh mapped through the deformation
     return FrameResult(
         index=frame.index,
         log_time_ns=frame.log_time_ns,
@@ -588,9 +591,6 @@ def replay_log(log_path: str | os.PathLike[str], options: ReplayOptions | None =
     if len(results) > 1:
         duration += duration / (len(results) - 1)
     flagged = sum(1 for r in results if bool(getattr(r.estimate, "flagged", False)))
-    mesh_s = float(getattr(estimator, "mesh_seconds", 0.0))
-    times.mesh += mesh_s
-    times.solve = max(0.0, times.solve - mesh_s)
     report = ReplayReport(
         log=str(log),
         frames=len(results),

@@ -4,7 +4,7 @@ Prints, in one run: end-to-end frames/s and real-time factor, the time split by 
 smooth, write), the accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
 mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS, and the machine.
 
-    python benchmarks/replay.py --frames 300 --object spatula --model default
+    python benchmarks/session.py --frames 300 --object spatula --model default
 """
 
 from __future__ import annotations
