@@ -37,6 +37,21 @@ def as_log_error(path: Path, what: str, exc: Exception) -> LogReadError:
     return LogReadError(f"{path}: {what}: {one_line(exc)}")
 
 
+def guarded(path: Path, items: Iterator[Any]) -> Iterator[Any]:
+    """Yield from a reader's message iterator, turning whatever the reader raises into a one-line
+    :class:`LogReadError` naming ``path`` (a try per item is free; a context manager per item is not)."""
+    while True:
+        try:
+            item = next(items, None)
+        except ReplayError:
+            raise
+        except Exception as exc:
+            raise as_log_error(path, "cannot read messages", exc) from exc
+        if item is None:
+            return
+        yield item
+
+
 @contextlib.contextmanager
 def wrap_errors(path: Path, what: str) -> Iterator[None]:
     """Re-raise any library error as one :class:`LogReadError` line naming ``path`` and ``what`` failed."""

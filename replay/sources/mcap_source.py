@@ -17,9 +17,9 @@ from mcap.reader import McapReader, make_reader
 from mcap.records import Channel, Schema
 from mcap_ros2.decoder import DecoderFactory
 
-from replay.errors import LogReadError, ReplayError
+from replay.errors import LogReadError
 from replay.records import RawMessage
-from replay.sources.base import LogSource, TopicInfo, as_log_error, one_line, wrap_errors
+from replay.sources.base import LogSource, TopicInfo, guarded, one_line, wrap_errors
 from replay.sources.decode import normalize_type
 
 
@@ -113,15 +113,7 @@ class McapSource(LogSource):
             if not names:
                 return
         it = self._reader.iter_messages(topics=names, starting_at=start_ns, ending_before=stop_ns)
-        while True:
-            try:
-                item = next(it, None)
-            except ReplayError:
-                raise
-            except Exception as exc:  # per-message try is free; a context manager per message is not
-                raise as_log_error(self.path, "cannot read messages", exc) from exc
-            if item is None:
-                return
+        for item in guarded(self.path, it):
             schema, channel, message = item
             self._channels.setdefault(channel.id, channel)
             if schema is not None:

@@ -12,7 +12,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from replay.errors import LogReadError, ReplayError
 from replay.records import RawMessage, Record
-from replay.sources.base import LogSource, TopicInfo, as_log_error, one_line, wrap_errors
+from replay.sources.base import LogSource, TopicInfo, as_log_error, guarded, one_line, wrap_errors
 from replay.sources.decode import WRENCH_STAMPED, fast_wrench_stamped, normalize_type, to_records
 
 
@@ -126,15 +126,7 @@ class RosbagsSource(LogSource):
         if not conns:
             return
         it = self._reader.messages(connections=conns, start=start_ns, stop=stop_ns)
-        while True:
-            try:
-                item = next(it, None)
-            except ReplayError:
-                raise
-            except Exception as exc:  # per-message try is free; a context manager per message is not
-                raise as_log_error(self.path, "cannot read messages", exc) from exc
-            if item is None:
-                return
+        for item in guarded(self.path, it):
             conn, t_ns, data = item
             yield RawMessage(topic=conn.topic, msgtype=normalize_type(conn.msgtype), log_time_ns=int(t_ns), data=data)
 
