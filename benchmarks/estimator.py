@@ -24,6 +24,10 @@ are printed with the figures (a shared box makes latencies noisy: compare ratios
 
 from __future__ import annotations
 
+import os as _os
+
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
+
 import argparse
 import json
 import os

@@ -9,6 +9,10 @@ mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``
 
 from __future__ import annotations
 
+import os as _os
+
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
+
 import argparse
 import os
 import platform

@@ -16,6 +16,9 @@ from typing import Any
 
 import click
 
+# see virdo_est/__init__.py: OpenMP threads that spin between open3d's and torch's parallel regions
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 # name -> (module, one-line help shown in ``virdo-est --help`` without importing the module)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("replay.commands.demo", "Simulate a short session, replay it with the default model, report accuracy."),

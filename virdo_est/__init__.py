@@ -11,7 +11,14 @@ The notebook API (names are imported lazily, so ``import virdo_est`` stays cheap
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Any
+
+# torch and open3d each bring an OpenMP runtime whose idle threads spin for a while after every parallel region;
+# alternating the two per frame (crop, then solve) made the first torch call after each crop 10-40x slower here
+# (linearisation 2-3 ms -> 80-100 ms; replay 9 -> 18 frames/s with this). Passive waiting removes it. Set before
+# torch loads; a value the user exported is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 
