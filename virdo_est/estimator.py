@@ -370,6 +370,7 @@ class Estimator:
 
     def reset(self) -> None:
         """Forget every frame (a new sequence)."""
+        self._warm = False
         self.filter = LatentFilter(self.k, self.config.filter) if self.config.filter.enabled else None
         self._records: list[_FrameRecord] = []
         self._last_c: np.ndarray | None = None
@@ -441,12 +442,15 @@ class Estimator:
         return np.asarray(self.model.u_mean.detach().double().numpy()), "none"
 
     def _init(self, t_ns: int) -> np.ndarray | None:
+        self._warm = False
         ws = self.config.solver.warm_start
         if ws == "filter" and self.filter is not None:
             pred = self.filter.predict(t_ns)
             if pred is not None:
+                self._warm = True
                 return pred[0]
         if ws in ("filter", "previous") and self._last_c is not None:
+            self._warm = True
             return self._last_c.copy()
         if isinstance(self._solver, AdamSolver):
             return None
@@ -602,7 +606,7 @@ class Estimator:
                     free_weight=self.config.solver.free_space.weight, prior=prior,
                 )
                 t0 = time.perf_counter()
-                solver = self._solver if init is None else self._warm_solver
+                solver = self._warm_solver if self._warm else self._solver
                 res = solver.solve(prob, init=init)
                 solve_time = time.perf_counter() - t0
             except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
