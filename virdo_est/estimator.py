@@ -141,9 +141,11 @@ class SolverConfig:
     """Std of that prior (latent units), one or k values; it keeps unobservable directions of c bounded."""
     free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
     """Free-space residuals along the camera rays."""
-    warm_max_iterations: int | None = 4
-    """LM / Gauss–Newton iterations of a warm-started solve (None: ``lm.max_iterations``). From replays with the
-    shipped model: 4 warm iterations gave the same deflection error as 10, 25 % faster per frame."""
+    warm_max_iterations: int | None = None
+    """LM / Gauss–Newton iterations of a solve started from the filter's prediction or the previous frame (None:
+    ``lm.max_iterations``). 4 gave the same deflection error as 10 on replays of simulated sessions, 25 % faster,
+    but on the benchmark's partial-view sequences it let the filtered estimate drift on two tools (CD ×10³
+    0.29 → 2.6 on the spatula), so the default keeps the full count."""
 
     def __post_init__(self) -> None:
         if self.warm_max_iterations is not None and self.warm_max_iterations < 1:
