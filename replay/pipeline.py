@@ -94,6 +94,10 @@ class ReplayOptions:
     must stay inside it."""
     progress: bool = True
     """Show a progress bar on stderr."""
+    threads: int | None = 1
+    """torch threads during the replay (restored after); None: leave torch's setting. The per-frame problems are
+    small (a few hundred points): one thread was fastest here (18.7 frames/s against 17.0 with two, and 11.5 with
+    two and OpenMP's active waiting)."""
 
 
 @dataclass
@@ -468,13 +472,26 @@ def replay_log(log_path: str | os.PathLike[str], options: ReplayOptions | None =
     :class:`ReplayReport` (also written as JSON when ``options.json_report`` is set). Raises
     :class:`~replay.errors.ReplayError` (or another domain error) with a one-line message for bad input.
     """
+    import torch
+
+    opts = options or ReplayOptions()
+    previous = torch.get_num_threads()
+    if opts.threads is not None:
+        torch.set_num_threads(max(1, opts.threads))
+    try:
+        return _replay_log(Path(log_path), opts)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     from replay.sources import open_log
     from replay.topics import select_topics
     from virdo_est.estimator import Estimator, EstimatorConfig
     from virdo_est.model.io import load_model
 
-    opts = options or ReplayOptions()
-    log = Path(log_path)
+    opts = options
+    log = log_path
     if not log.exists():
         raise ReplayError(f"{log}: no such log file or folder")
     wall0 = time.perf_counter()

@@ -60,6 +60,8 @@ def _summary_table(report: object) -> str:
 @click.option("--tf-topic", multiple=True)
 @click.option("--topics-config", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML file with a [topics] table of overrides.")
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              help="torch threads (the per-frame solves are small: one was fastest on 2 cores).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
 def command(
     log: Path,
@@ -82,6 +84,7 @@ def command(
     wrench_topic: str | None,
     tf_topic: tuple[str, ...],
     topics_config: Path | None,
+    threads: int,
     quiet: bool,
 ) -> None:
     """Read -> align -> calibrate/crop -> estimate -> write, over LOG (.mcap, .bag or a ROS 2 bag folder)."""
@@ -109,6 +112,7 @@ def command(
         use_truth=not no_truth,
         max_frames=max_frames,
         progress=not quiet,
+        threads=threads,
     )
     report = replay_log(log, options)
     if not quiet:
