@@ -505,6 +505,9 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     if truth is not None and not Path(truth).exists():
         raise ReplayError(f"--truth {truth}: no such file")
 
+    # the log first: a file that is not a usable log is named before any question about the model
+    with open_log(log) as source:
+        select_topics(source, opts.topics, require_wrench=False, warn=False)
     calib = CalibrationFile.load(opts.calib) if opts.calib is not None else None
     model = load_model(opts.model)
     obj_name = _resolve_object(model, opts, calib, truth)

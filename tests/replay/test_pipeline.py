@@ -226,3 +226,14 @@ def test_cli_replay_bad_input_is_one_line(tmp_path: Path) -> None:
 def test_unknown_object_is_a_clear_error(sessions: dict[str, SessionInfo]) -> None:
     with pytest.raises(ReplayError, match="--object 'no_such_tool'"):
         replay_log(sessions["mcap"].log_path, ReplayOptions(model=MODEL, object_name="no_such_tool", progress=False))
+
+
+def test_log_without_depth_is_named_before_the_model(shared_fixtures: Path) -> None:
+    """A real ROS 1 bag with no depth topic: the error names the file and what is missing, not the model."""
+    bag = shared_fixtures / "rosbag_js" / "example.bag"
+    before = _digest(bag)
+    result = CliRunner().invoke(main, ["replay", str(bag), "--quiet"])
+    assert result.exit_code == 1
+    assert "no depth topic" in result.output
+    assert str(bag) in result.output
+    assert _digest(bag) == before
