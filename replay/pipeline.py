@@ -18,6 +18,7 @@ fixture reaction ``u = -R_object_sensor @ f_contact``.
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
 import os
@@ -320,15 +321,13 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
     )
 
 
-def _iter_frames(source: Any, selection: Any, options: ReplayOptions) -> Iterator[Frame]:
+def aligned_frames(source: Any, selection: Any, options: ReplayOptions) -> tuple[Iterator[Frame], Any]:
+    """The aligned frames of ``source`` (at most ``options.max_frames``) and the aligner's live counters."""
     from replay import align
 
-    it = align.frames(source, selection, time_source=options.time_source)
-    for n, frame in enumerate(it):
-        if options.max_frames is not None and n >= options.max_frames:
-            break
-        yield frame
-    _iter_frames.stats = it.stats  # type: ignore[attr-defined]
+    aligner = align.frames(source, selection, time_source=options.time_source)
+    frames = aligner if options.max_frames is None else itertools.islice(aligner, options.max_frames)
+    return frames, aligner.stats
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -553,7 +552,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         flags: dict[str, int] = {}
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
         t_read = time.perf_counter()
-        frames_iter = iter(_iter_frames(source, selection, opts))
+        frames_iter, stats = aligned_frames(source, selection, opts)
         while True:
             try:
                 frame = next(frames_iter)
@@ -565,7 +564,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
             bar.update(1)
             t_read = time.perf_counter()
         bar.close()
-        align_stats = dict(_iter_frames.stats.as_dict())  # type: ignore[attr-defined]
+        align_stats = dict(stats.as_dict())
     if not results:
         raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
 

@@ -85,7 +85,7 @@ def write_outputs(
     tf: TFBuffer,
 ) -> dict[str, str]:
     """Write the annotated log (``options.mcap``) and the Rerun recording (``options.rrd``) in one pass."""
-    from replay.pipeline import _iter_frames
+    from replay.pipeline import aligned_frames
     from replay.sinks import McapAnnotator, RerunSink
     from replay.sources import open_log
 
@@ -113,7 +113,8 @@ def write_outputs(
                 mcap.write(frame_output(r, object_frame=object_frame))
         else:
             with open_log(log) as source:
-                for frame in _iter_frames(source, selection, options):
+                frames, _stats = aligned_frames(source, selection, options)
+                for frame in frames:
                     res = by_index.get(frame.index)
                     if res is None:
                         continue
