@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _machine import cpu_model  # benchmarks/_machine.py
 from scipy.spatial.transform import Rotation
 
 from calibration import (
@@ -45,16 +46,8 @@ from calibration import (
 
 
 def machine() -> dict[str, Any]:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": cpu_model(),
         "cores_visible": os.cpu_count(),
         "omp_threads": os.environ.get("OMP_NUM_THREADS", "unset"),
         "python": platform.python_version(),

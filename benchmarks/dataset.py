@@ -17,6 +17,7 @@ import statistics
 import time
 
 import numpy as np
+from _machine import cpu_model  # benchmarks/_machine.py
 
 
 def main() -> None:
@@ -33,7 +34,7 @@ def main() -> None:
     ap.add_argument("--no-baseline", action="store_true", help="skip the scikit-fem comparison")
     args = ap.parse_args()
 
-    cpu = platform.processor() or platform.machine()
+    cpu = cpu_model()
     print(f"machine: {platform.node()} {cpu}, {os.cpu_count()} cores, load average {os.getloadavg()}")
     print(f"{'tool':<16}{'tets':>7}{'dofs':>8}{'mesh s':>8}{'asm s':>8}{'fact s':>8}{'solve ms':>10}{'sdf25k ms':>10}")
     baseline_done = args.no_baseline

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import os as _os
 
+from _machine import cpu_model  # benchmarks/_machine.py
+
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
 
 import argparse
@@ -47,16 +49,6 @@ def _sample_surface(V: np.ndarray, F: np.ndarray, n: int, rng: np.random.Generat
     idx = rng.choice(len(F), size=n, p=area / area.sum())
     b = rng.dirichlet(np.ones(3), size=n)
     return np.einsum("nj,njk->nk", b, tri[idx])
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     load1 = os.getloadavg()
-    machine = {"cpu": _cpu_name(), "cores": os.cpu_count(), "torch_threads": args.threads,
+    machine = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch_threads": args.threads,
                "torch": torch.__version__, "python": platform.python_version(),
                "loadavg_start": load0, "loadavg_end": load1}
     print(f"\nmachine: {machine['cpu']}, {machine['cores']} cores, torch {machine['torch']} with "

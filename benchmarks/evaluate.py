@@ -22,20 +22,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from _machine import cpu_model  # benchmarks/_machine.py
+
 
 def machine() -> dict[str, object]:
     import torch
 
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": cpu_model(),
         "cores_visible": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,

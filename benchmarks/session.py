@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import os as _os
 
+from _machine import cpu_model  # benchmarks/_machine.py
+
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
 
 import argparse
 import os
-import platform
 import resource
 import tempfile
 import time
@@ -48,7 +49,7 @@ def main() -> None:
                              overwrite=True),
     )  # fmt: skip
     sim_s = time.perf_counter() - t0
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads "
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch threads "
           f"{args.threads}, load average {os.getloadavg()[0]:.2f}")
     print(f"session: {info.frames} frames of {info.object} ({info.duration_s:.1f} s), simulated in {sim_s:.1f} s, "
           f"{info.log_path}")

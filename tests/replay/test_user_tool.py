@@ -84,7 +84,7 @@ def test_mesh_spec_dataset_train_replay(tmp_path: Path) -> None:
     assert rep["object"] == "my_strip"
     # a --quick model is not accurate (flagged frames are expected); the workflow must still run through
     assert rep["frames"] == 20
-    assert rep["frames_estimated"] + rep["frames_flagged"] == 20
+    assert rep["accuracy"]["frames_compared"] == 20  # every frame matched to the truth by its log time
     assert np.isfinite(rep["accuracy"]["cd_mean"])
     with AnyReader([out_mcap]) as reader:
         surface = [c for c in reader.connections if c.topic == "/virdo_est/surface"]
