@@ -62,9 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points", type=int, default=400, help="observed points per solve")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--process-noise", type=float, default=None, help="filter q (latent units / sqrt(s))")
-    ap.add_argument("--prior", choices=["dataset", "broad"], default="broad",
-                    help="latent prior of the LM variants: N(0, 2²) (the Estimator's default) or the training codes' "
-                    "statistics (latent_prior_from_dataset)")
+    ap.add_argument("--prior", choices=["model", "dataset", "broad"], default="model",
+                    help="latent prior of the LM variants: the training codes' statistics recorded in the model file "
+                    "(the Estimator's default), the same recomputed from --dataset (latent_prior_from_dataset), or "
+                    "N(0, 2²)")
+    ap.add_argument("--step-tol", type=float, default=None, help="LM step_tolerance (default: LMConfig's)")
+    ap.add_argument("--cost-tol", type=float, default=None, help="LM cost_tolerance (default: LMConfig's)")
+    ap.add_argument("--max-iter", type=int, default=None, help="LM max_iterations (default: LMConfig's)")
+    ap.add_argument("--warm-max-iter", type=int, default=-1,
+                    help="LM iterations of warm-started solves (default: SolverConfig's; 0: no separate cap)")
     ap.add_argument("--skip-adam", action="store_true", help="leave out the (slow) baseline (a)")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     ap.add_argument("--seed", type=int, default=0)
@@ -81,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         latent_prior_from_dataset,
     )
     from virdo_est.filter import FilterConfig
+    from virdo_est.infer import LMConfig
     from virdo_est.metrics import chamfer_distance
     from virdo_est.model import load_model
     from virdo_est.sequences import ViewConfig, dataset_sequence
@@ -98,10 +105,18 @@ def main(argv: list[str] | None = None) -> int:
         base = replace(base, filter=FilterConfig(process_noise=args.process_noise))
 
     def variants_for(name: str) -> dict[str, EstimatorConfig]:
-        solver = SolverConfig()
+        lm = LMConfig()
+        lm = replace(lm, step_tolerance=lm.step_tolerance if args.step_tol is None else args.step_tol,
+                     cost_tolerance=lm.cost_tolerance if args.cost_tol is None else args.cost_tol,
+                     max_iterations=lm.max_iterations if args.max_iter is None else args.max_iter)
+        solver = SolverConfig(lm=lm)
+        if args.warm_max_iter >= 0:
+            solver = replace(solver, warm_max_iterations=args.warm_max_iter or None)
         if args.prior == "dataset":  # the training codes' distribution (the paper's Adam keeps no prior)
             mean, std = latent_prior_from_dataset(model, ds, name)
-            solver = SolverConfig(prior_mean=mean, prior_std=std)
+            solver = replace(solver, prior_mean=mean, prior_std=std)
+        elif args.prior == "broad":
+            solver = replace(solver, prior_mean=0.0, prior_std=2.0)
         off = replace(base.filter, enabled=False)
         out = {
             "a_adam_paper": replace(base, solver=replace(solver, method="adam", warm_start="cold"), filter=off),
@@ -139,9 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         runs: dict[str, list[Any]] = {}
         step_times: dict[str, list[float]] = {}
         variants = variants_for(name)
-        results["prior"] = {"mean": list(variants["d_lm_filter"].solver.prior_mean)
-                            if isinstance(variants["d_lm_filter"].solver.prior_mean, tuple) else
-                            variants["d_lm_filter"].solver.prior_mean}
+        results["prior"] = {"source": est_probe.prior_source if args.prior == "model" else args.prior,
+                            "mean": est_probe._prior_c.mean.tolist()}
         for vname, cfg in variants.items():
             est = Estimator(model, object=name, config=cfg)
             outs = []

@@ -85,8 +85,9 @@ class EstimatorError(VirdoError):
 class PointsConfig:
     """How a frame's observed cloud becomes the solver's point set."""
 
-    max_points: int = 400
-    """Subsample the observed points to at most this many (fixed size: the solve cost is ~linear in it)."""
+    max_points: int = 300
+    """Subsample the observed points to at most this many (fixed size: the solve cost is ~linear in it; 400
+    gave the same CD on ``benchmarks/estimator.py`` at 1.3× the time)."""
     min_points: int = 20
     """Fewer usable points than this → no solve (status ``no_points``)."""
     box_margin: float = 1.3
@@ -134,11 +135,18 @@ class SolverConfig:
     warm_start: Literal["filter", "previous", "cold"] = "filter"
     """Start each solve from the filter's prediction, the previous frame's estimate, or cold (the prior mean
     for LM; N(0, init_std²) for Adam)."""
-    prior_mean: float | tuple[float, ...] = 0.0
-    """Mean of the Gaussian prior on c: one value for every component, or k values (see
-    :func:`latent_prior_from_dataset` for the training codes' statistics)."""
-    prior_std: float | tuple[float, ...] = 2.0
-    """Std of that prior (latent units), one or k values; it keeps unobservable directions of c bounded."""
+    prior_mean: float | tuple[float, ...] | None = None
+    """Mean of the Gaussian prior on c: one value for every component, or k values; None: the object's
+    training codes' mean recorded in the model file (``ObjectInfo.code_mean``), or 0 for a model file without
+    it (see also :func:`latent_prior_from_dataset`)."""
+    prior_std: float | tuple[float, ...] | None = None
+    """Std of that prior (latent units), one or k values; it keeps unobservable directions of c bounded.
+    None: ``prior_inflate`` × the training codes' std (at least ``prior_floor``) from the model file, or 2.0
+    for a model file without it."""
+    prior_inflate: float = 3.0
+    """See ``prior_std``."""
+    prior_floor: float = 0.02
+    """See ``prior_std``."""
     free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
     """Free-space residuals along the camera rays."""
     warm_max_iterations: int | None = None
@@ -147,18 +155,37 @@ class SolverConfig:
     but on the benchmark's partial-view sequences it let the filtered estimate drift on two tools (CD ×10³
     0.29 → 2.6 on the spatula), so the default keeps the full count."""
 
+    reanchor_every: int | None = 10
+    """Every this many warm-started frames, solve the frame cold as well (from the prior mean) and keep the
+    result of lower cost: a warm start can hold the estimate in a worse local minimum after the load changes
+    (measured on the pole: CD ×10³ 0.27 warm against 0.17 cold). None: never on a schedule."""
+    reanchor_residual_ratio: float | None = 1.5
+    """… and whenever a warm solve's residual exceeds this × the running mean of the recent residuals.
+    None: never on the residual."""
+
     def __post_init__(self) -> None:
+        if self.reanchor_every is not None and self.reanchor_every < 1:
+            raise ConfigError(f"solver config: reanchor_every must be >= 1 or None, got {self.reanchor_every}")
+        if self.reanchor_residual_ratio is not None and not self.reanchor_residual_ratio > 1:
+            raise ConfigError(
+                f"solver config: reanchor_residual_ratio must be > 1 or None, got {self.reanchor_residual_ratio}"
+            )
         if self.warm_max_iterations is not None and self.warm_max_iterations < 1:
             raise ConfigError(f"solver config: warm_max_iterations must be >= 1, got {self.warm_max_iterations}")
         if self.method not in ("lm", "gauss_newton", "adam"):
             raise ConfigError(f"solver config: method must be lm|gauss_newton|adam, got {self.method!r}")
         if self.warm_start not in ("filter", "previous", "cold"):
             raise ConfigError(f"solver config: warm_start must be filter|previous|cold, got {self.warm_start!r}")
-        std = np.atleast_1d(np.asarray(self.prior_std, dtype=np.float64))
-        if not (np.all(np.isfinite(std)) and np.all(std > 0)):
-            raise ConfigError(f"solver config: prior_std must be > 0, got {self.prior_std}")
-        if not np.all(np.isfinite(np.atleast_1d(np.asarray(self.prior_mean, dtype=np.float64)))):
+        if self.prior_std is not None:
+            std = np.atleast_1d(np.asarray(self.prior_std, dtype=np.float64))
+            if not (np.all(np.isfinite(std)) and np.all(std > 0)):
+                raise ConfigError(f"solver config: prior_std must be > 0, got {self.prior_std}")
+        if self.prior_mean is not None and not np.all(
+            np.isfinite(np.atleast_1d(np.asarray(self.prior_mean, dtype=np.float64)))
+        ):
             raise ConfigError(f"solver config: prior_mean must be finite, got {self.prior_mean}")
+        if not (self.prior_inflate > 0 and self.prior_floor > 0):
+            raise ConfigError(f"solver config: prior_inflate and prior_floor must be > 0, got {self}")
 
 
 @dataclass(frozen=True)
@@ -350,9 +377,22 @@ class Estimator:
         self._eye3 = torch.eye(3)
         self._tangents = torch.eye(3).reshape(3, 1, 1, 3).expand(3, 1, V, 3).contiguous()
         s = self.config.solver
+        code_mean, code_std = self.info.code_mean, self.info.code_std
+        prior_mean: Any = s.prior_mean
+        prior_std: Any = s.prior_std
+        if prior_mean is None:
+            prior_mean = code_mean if code_mean is not None else 0.0
+        if prior_std is None:
+            prior_std = np.maximum(s.prior_inflate * code_std, s.prior_floor) if code_std is not None else 2.0
+        self.prior_source: Literal["model", "config", "broad"] = (
+            "config" if s.prior_mean is not None or s.prior_std is not None
+            else "model" if code_mean is not None else "broad"
+        )
+        """Where the prior on c came from: the model file's training-code statistics, the config, or the
+        broad N(0, 2²) of a model file without them."""
         try:
-            mean = np.broadcast_to(np.asarray(s.prior_mean, dtype=np.float64), (self.k,))
-            std = np.broadcast_to(np.asarray(s.prior_std, dtype=np.float64), (self.k,))
+            mean = np.broadcast_to(np.asarray(prior_mean, dtype=np.float64), (self.k,))
+            std = np.broadcast_to(np.asarray(prior_std, dtype=np.float64), (self.k,))
         except ValueError:
             raise EstimatorError(
                 f"solver.prior_mean/prior_std must have 1 or {self.k} values, got {s.prior_mean}, {s.prior_std}"
@@ -373,6 +413,8 @@ class Estimator:
     def reset(self) -> None:
         """Forget every frame (a new sequence)."""
         self._warm = False
+        self._since_cold = 0
+        self._residual_ema: float | None = None
         self.filter = LatentFilter(self.k, self.config.filter) if self.config.filter.enabled else None
         self._records: list[_FrameRecord] = []
         self._last_c: np.ndarray | None = None
@@ -457,6 +499,28 @@ class Estimator:
         if isinstance(self._solver, AdamSolver):
             return None
         return self._prior_c.mean.copy()
+
+    def _maybe_reanchor(
+        self, prob: VirdoLatentProblem, res: SolveResult, prior: LatentPrior
+    ) -> SolveResult:
+        """A warm solve's result, or that of a cold solve of the same problem when one is due (on the schedule,
+        after a residual jump, or after a failed warm solve) and reaches a lower cost."""
+        s = self.config.solver
+        self._since_cold += 1
+        due = not res.ok
+        if s.reanchor_every is not None and self._since_cold >= s.reanchor_every:
+            due = True
+        ema = self._residual_ema
+        if s.reanchor_residual_ratio is not None and ema is not None and res.ok:
+            due = due or res.residual > s.reanchor_residual_ratio * ema
+        if not due or isinstance(self._solver, AdamSolver):
+            return res
+        self._since_cold = 0
+        cold = self._solver.solve(prob, init=prior.mean.copy())
+        if cold.ok and (not res.ok or cold.cost < res.cost):
+            return replace(cold, iterations=cold.iterations + res.iterations,
+                           elapsed_s=cold.elapsed_s + res.elapsed_s, message="re-anchored from the prior mean")
+        return replace(res, iterations=res.iterations + cold.iterations, elapsed_s=res.elapsed_s + cold.elapsed_s)
 
     def shape_from_latent(
         self, c: np.ndarray, force_N: np.ndarray, *, init: np.ndarray | None = None
@@ -610,6 +674,13 @@ class Estimator:
                 t0 = time.perf_counter()
                 solver = self._warm_solver if self._warm else self._solver
                 res = solver.solve(prob, init=init)
+                if self._warm:
+                    res = self._maybe_reanchor(prob, res, prior)
+                else:
+                    self._since_cold = 0
+                if res.ok and math.isfinite(res.residual):
+                    ema = self._residual_ema
+                    self._residual_ema = res.residual if ema is None else 0.8 * ema + 0.2 * res.residual
                 solve_time = time.perf_counter() - t0
             except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
                 res = None

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import enum
+import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -256,10 +257,12 @@ class LMConfig:
     """The robust loss's threshold in units of σ (outliers beyond it are down-weighted)."""
     initial_damping: float = 1e-3
     """Starting λ of the damped normal equations (H + λ diag(H)) δ = −g."""
-    step_tolerance: float = 0.1
+    step_tolerance: float = 4.0
     """Converged when the Gauss–Newton step's squared Mahalanobis length δᵀHδ (twice the decrease the
-    linearisation predicts, in nats) falls below this: the estimate is within ~0.3 std of the optimum."""
-    cost_tolerance: float = 0.05
+    linearisation predicts, in nats) falls below this: the estimate is within ~2 std of the optimum of this
+    frame's objective, closer than the frame-to-frame scatter of that optimum (0.1 took 2.4× the iterations for
+    the same CD on ``benchmarks/estimator.py``)."""
+    cost_tolerance: float = 2.0
     """… or when an accepted step lowers the cost by less than this (nats of the robust log-likelihood)
     while the linearisation predicts less than ``stall_decrease`` more (ReLU kinks stall the last steps)."""
     stall_decrease: float = 1.0
@@ -547,6 +550,11 @@ class VirdoLatentProblem(LatentProblem):
         self._A = [a.float() for a in A_list]  # per target tensor (hidden, d)
         self._b = [b.float() for b in b_list]  # (hidden,)
         self._lasts = lasts
+        # the same stacked over the target tensors: one pre-activation product per linearisation
+        self._A_all = torch.cat(self._A, dim=0)  # (Σ hidden, d)
+        self._b_all = torch.cat(self._b, dim=0)
+        bounds = np.cumsum([0] + [a.shape[0] for a in self._A])
+        self._spans = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
         self._shapes = model.deform_hyper.shapes
         self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -567,11 +575,12 @@ class VirdoLatentProblem(LatentProblem):
 
     def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:
         outs, touts = [], []
-        for A, b, (W, bl) in zip(self._A, self._b, self._lasts, strict=True):
-            pre = A @ v + b
-            active = (pre > 0).to(pre.dtype)
-            cols = torch.cat([(pre * active).unsqueeze(1), A * active.unsqueeze(1)], dim=1)  # (hid, 1 + d)
-            res = W @ cols  # (numel, 1 + d)
+        pre = torch.addmv(self._b_all, self._A_all, v)
+        active = pre > 0
+        # (Σ hid, 1 + d): the hidden activation and its d tangents, zero where the ReLU is off
+        cols = torch.cat([pre.unsqueeze(1), self._A_all], dim=1).mul_(active.unsqueeze(1))
+        for (lo, hi), (W, bl) in zip(self._spans, self._lasts, strict=True):
+            res = W @ cols[lo:hi]  # (numel, 1 + d)
             outs.append(res[:, 0] + bl)
             touts.append(res[:, 1:].t())  # (d, numel)
         w, bb = self._pack(outs)

@@ -1006,6 +1006,11 @@ def train_dataset(
         "train_scenes": len(data.train),
         "val_scenes": len(data.val),
     }
+    contact_sets: dict[int, list[np.ndarray]] = {}
+    for sc in data.train:
+        if sc.contact_points is not None:
+            contact_sets.setdefault(sc.object_index, []).append(sc.contact_points)
+    result.model.record_code_statistics(contact_sets)  # the estimator's default prior on c
     save_model(result.model, paths["model"], metadata=summary)
     return TrainOutputs(result=result, paths=paths)
 

@@ -27,7 +27,7 @@ from virdo_est.estimator import (
     SolverConfig,
 )
 from virdo_est.filter import FilterConfig, FilterStatus
-from virdo_est.infer import LMConfig, SolveResult, SolveStatus
+from virdo_est.infer import LevenbergMarquardtSolver, LMConfig, SolveResult, SolveStatus
 from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, ObjectInfo, VirdoModel, save_model
 from virdo_est.sequences import model_sequence
 
@@ -83,7 +83,10 @@ def test_flagged_frames_do_not_stop_the_run(model: VirdoModel, monkeypatch: pyte
     rng = np.random.default_rng(0)
     codes = smooth_codes(10, rng)
     seq = model_sequence(model, "ball", codes, np.tile(U, (10, 1)), n_points=200, noise_sigma=1e-3, rng=rng)
-    est = Estimator(model, object="ball")
+    # no scheduled cold re-solves: the forced failures below count the solver's calls (a failed warm solve is
+    # still retried cold)
+    est = Estimator(model, object="ball", config=EstimatorConfig(
+        solver=SolverConfig(reanchor_every=None, reanchor_residual_ratio=None)))
     frames: list[EstimatorFrame | tuple] = [EstimatorFrame(f.points_m, f.force_N, f.t_ns) for f in seq]
     frames[3] = (np.zeros((0, 3)), U, seq[3].t_ns)  # empty cloud
     frames[5] = (np.full((300, 3), np.nan), U, seq[5].t_ns)  # all-NaN cloud
@@ -92,10 +95,10 @@ def test_flagged_frames_do_not_stop_the_run(model: VirdoModel, monkeypatch: pyte
 
     def flaky(problem, init=None):  # type: ignore[no-untyped-def]
         calls["n"] += 1
-        if calls["n"] == 6:  # frame 7 (frames 3 and 5 have no solve): the solver fails
+        if calls["n"] in (6, 7):  # frame 7 (frames 3 and 5 have no solve): the solver fails, and its cold retry
             return SolveResult(np.full(K, np.nan), np.full((K, K), np.nan), np.nan, np.nan, 3, SolveStatus.DIVERGED,
                                message="forced")
-        if calls["n"] == 7:  # frame 8: the solver raises a numerical error
+        if calls["n"] == 8:  # frame 8: the solver raises a numerical error
             raise RuntimeError("forced numerical failure")
         return real_solve(problem, init=init)
 
@@ -322,3 +325,40 @@ def test_marching_cubes_mesh_on_request_lies_on_the_deformed_zero_level(model: V
     assert np.median(d) < 0.03 * info.scale_m  # the icosphere's facets are ~1.5 % off a round surface
     with pytest.raises(VirdoError, match="no latent"):
         est.marching_cubes_mesh(Estimator(model, object="ball").step(np.zeros((0, 3)), U, 0))
+
+
+def test_a_failed_warm_solve_is_retried_cold_and_the_schedule_solves_cold(
+    model: VirdoModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rng = np.random.default_rng(3)
+    codes = smooth_codes(12, rng)
+    seq = model_sequence(model, "ball", codes, np.tile(U, (12, 1)), n_points=200, noise_sigma=1e-3, rng=rng)
+    est = Estimator(model, object="ball", config=EstimatorConfig(
+        solver=SolverConfig(warm_start="previous", reanchor_every=4, reanchor_residual_ratio=None),
+        filter=FilterConfig(enabled=False)))
+    est._warm_solver = LevenbergMarquardtSolver(est.config.solver.lm)  # a separate object to patch
+    real_warm, real_cold = est._warm_solver.solve, est._solver.solve
+    calls = {"warm": 0, "cold": 0}
+
+    def warm(problem, init=None):  # type: ignore[no-untyped-def]
+        calls["warm"] += 1
+        if calls["warm"] == 2:  # frame 2: the warm solve diverges
+            return SolveResult(np.full(K, np.nan), np.full((K, K), np.nan), np.nan, np.nan, 3, SolveStatus.DIVERGED)
+        return real_warm(problem, init=init)
+
+    def cold(problem, init=None):  # type: ignore[no-untyped-def]
+        calls["cold"] += 1
+        return real_cold(problem, init=init)
+
+    monkeypatch.setattr(est._warm_solver, "solve", warm)
+    monkeypatch.setattr(est._solver, "solve", cold)
+    out = est.run([(f.points_m, f.force_N, f.t_ns) for f in seq])
+    assert out[2].status is EstimateStatus.OK  # rescued by the cold solve
+    assert out[2].iterations > 3
+    # frame 0 cold; frame 2 (failure); then every 4th warm frame after the last cold one: 6, 10
+    assert calls["cold"] == 4
+    assert calls["warm"] == 11
+    truth = np.stack([f.truth_latent for f in seq])
+    got = np.stack([e.latent for e in out])
+    assert np.all(np.isfinite(got))
+    assert np.abs(got - truth).max() < 0.2

@@ -159,3 +159,53 @@ def test_default_model_missing_or_present(tmp_path: Path, monkeypatch: pytest.Mo
     save_model(m, tmp_path / "nope.safetensors")
     loaded = load_model()
     assert loaded.object_names == m.object_names
+
+
+def test_code_statistics_are_recorded_saved_and_become_the_estimators_prior(tmp_path: Path) -> None:
+    from virdo_est.estimator import Estimator, EstimatorConfig, SolverConfig
+
+    m = small_model()
+    rng = np.random.default_rng(2)
+    sets = [rng.normal(size=(5, 3)).astype(np.float32) for _ in range(6)]
+    m.record_code_statistics({0: sets})  # the sphere only
+    with torch.no_grad():
+        codes = np.stack([m.contact_feature(torch.as_tensor(q)[None])[0].double().numpy() for q in sets])
+    assert np.allclose(m.objects[0].code_mean, codes.mean(0))
+    assert np.allclose(m.objects[0].code_std, codes.std(0))
+    assert m.objects[1].code_mean is None
+    m2 = load_model(save_model(m, tmp_path / "m.safetensors"))
+    assert np.array_equal(m2.objects[0].code_mean, m.objects[0].code_mean)
+    assert np.array_equal(m2.objects[0].code_std, m.objects[0].code_std)
+    assert m2.objects[1].code_mean is None
+    assert m2.objects[1].code_std is None
+    # the estimator's default prior: the recorded statistics (std inflated, floored); a broad one without them
+    est = Estimator(m2, object="sphere")
+    assert est.prior_source == "model"
+    assert np.allclose(est._prior_c.mean, codes.mean(0))
+    std = np.maximum(3.0 * codes.std(0), 0.02)
+    assert np.allclose(np.diag(est._prior_c.precision), 1.0 / std**2)
+    broad = Estimator(m2, object="box")
+    assert broad.prior_source == "broad"
+    assert np.allclose(broad._prior_c.mean, 0.0)
+    assert np.allclose(np.diag(broad._prior_c.precision), 0.25)
+    given = Estimator(m2, object="sphere", config=EstimatorConfig(solver=SolverConfig(prior_mean=0.5, prior_std=1.0)))
+    assert given.prior_source == "config"
+    assert np.allclose(given._prior_c.mean, 0.5)
+
+
+def test_bad_code_statistics_are_refused(tmp_path: Path) -> None:
+    m = small_model()
+    path = save_model(m, tmp_path / "m.safetensors")
+    raw = path.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8 : 8 + n])
+    table = json.loads(header["__metadata__"]["objects"])
+    table[0]["code_mean"] = [0.1, 0.2]  # k = 4 in the config
+    table[0]["code_std"] = [0.1, 0.2]
+    header["__metadata__"]["objects"] = json.dumps(table)
+    h = json.dumps(header).encode()
+    h += b" " * (-len(h) % 8)
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(struct.pack("<Q", len(h)) + h + raw[8 + n :])
+    with pytest.raises(ModelFileError, match="code_mean has 2 values"):
+        load_model(bad)

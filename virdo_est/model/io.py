@@ -4,7 +4,9 @@ Layout. Tensors: the model's ``state_dict`` (float32, or float16 when saved with
 loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32 normalised frame and
 ``objects.<i>.mesh_faces`` (F, 3) int32. Metadata (all strings): ``format`` = ``virdo-est-model``,
 ``format_version`` = :data:`FORMAT_VERSION`, ``config`` (ModelConfig JSON), ``objects`` (JSON list of
-``{"name", "center_m", "scale_m"}``) and ``user`` (JSON of the caller's ``metadata``).
+``{"name", "center_m", "scale_m"}``, plus ``"code_mean"`` and ``"code_std"`` where known: the statistics of
+the object's training contact features, the estimator's default prior on c) and ``user`` (JSON of the
+caller's ``metadata``).
 
 Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
 is built, and every problem raises :class:`ModelFileError` with one line naming the file.
@@ -67,7 +69,11 @@ def save_model(
         tensors[f"objects.{i}.mesh_vertices"] = torch.from_numpy(verts.copy())
         faces = np.ascontiguousarray(obj.mesh_faces, np.int32)
         tensors[f"objects.{i}.mesh_faces"] = torch.from_numpy(faces.copy())
-        table.append({"name": obj.name, "center_m": [float(v) for v in obj.center_m], "scale_m": obj.scale_m})
+        entry: dict[str, Any] = {"name": obj.name, "center_m": [float(v) for v in obj.center_m], "scale_m": obj.scale_m}
+        if obj.code_mean is not None and obj.code_std is not None:
+            entry["code_mean"] = [float(v) for v in obj.code_mean]
+            entry["code_std"] = [float(v) for v in obj.code_std]
+        table.append(entry)
     try:
         user = json.dumps(metadata or {}, sort_keys=True)
     except TypeError as exc:
@@ -154,6 +160,8 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
             objects.append(ObjectInfo(
                 name=str(entry["name"]), center_m=np.asarray(entry["center_m"], dtype=np.float64),
                 scale_m=float(entry["scale_m"]), mesh_vertices=verts, mesh_faces=faces,
+                code_mean=None if entry.get("code_mean") is None else np.asarray(entry["code_mean"], np.float64),
+                code_std=None if entry.get("code_std") is None else np.asarray(entry["code_std"], np.float64),
             ))
         except KeyError as exc:
             raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None

@@ -17,7 +17,7 @@ of s(x) with respect to c in k forward-mode passes (no autograd graph needed).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -35,7 +35,9 @@ class ObjectInfo:
 
     name: unique name; center_m (3,) float64 metres, object frame; scale_m: float metres (normalised =
     (x_m - center_m) / scale_m); mesh_vertices (V, 3) float32 normalised frame, nominal shape;
-    mesh_faces (F, 3) int32.
+    mesh_faces (F, 3) int32; code_mean / code_std (k,) float64 or None: mean and std of the contact features
+    c = ReLU(fc1(PointNet(Q))) over the object's training BCs (the estimator's default prior on c; None in
+    files written before they were recorded).
     """
 
     name: str
@@ -43,6 +45,8 @@ class ObjectInfo:
     scale_m: float
     mesh_vertices: np.ndarray
     mesh_faces: np.ndarray
+    code_mean: np.ndarray | None = None
+    code_std: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         center = np.asarray(self.center_m, dtype=np.float64)
@@ -65,6 +69,15 @@ class ObjectInfo:
         object.__setattr__(self, "scale_m", float(self.scale_m))
         object.__setattr__(self, "mesh_vertices", verts)
         object.__setattr__(self, "mesh_faces", faces.astype(np.int32))
+        if (self.code_mean is None) != (self.code_std is None):
+            raise ConfigError(f"object {self.name!r}: code_mean and code_std come together or not at all")
+        if self.code_mean is not None and self.code_std is not None:
+            m = np.asarray(self.code_mean, dtype=np.float64).reshape(-1)
+            sd = np.asarray(self.code_std, dtype=np.float64).reshape(-1)
+            if m.shape != sd.shape or not (np.all(np.isfinite(m)) and np.all(np.isfinite(sd)) and np.all(sd >= 0)):
+                raise ConfigError(f"object {self.name!r}: code_mean/code_std must be finite, of one length, std >= 0")
+            object.__setattr__(self, "code_mean", m)
+            object.__setattr__(self, "code_std", sd)
 
     def to_normalised(self, points_m: np.ndarray) -> np.ndarray:
         """(…, 3) metres, object frame → normalised frame, float32."""
@@ -119,6 +132,10 @@ class VirdoModel(nn.Module):
         names = [o.name for o in objects]
         if len(set(names)) != len(names):
             raise ConfigError(f"object names must be unique, got {names}")
+        for o in objects:
+            if o.code_mean is not None and len(o.code_mean) != config.contact_dim:
+                raise ConfigError(f"object {o.name!r}: code_mean has {len(o.code_mean)} values, the model's "
+                                  f"contact_dim is {config.contact_dim}")
         self.config = config
         self.objects: list[ObjectInfo] = list(objects)
         l, m = config.object_code_dim, config.force_code_dim
@@ -173,6 +190,25 @@ class VirdoModel(nn.Module):
         return hypo_forward(x, theta_o).squeeze(-1)
 
     # ------------------------------------------------------------------ force module
+    def record_code_statistics(self, contact_sets: dict[int, list[np.ndarray]]) -> None:
+        """Set each listed object's ``code_mean`` / ``code_std``: the mean and std of c = contact_feature(Q) over
+        its training contact sets ``{object index: [(Mc, 3) float32 normalised, …]}`` (the estimator's default
+        prior on c). Objects not listed keep theirs."""
+        k = self.config.contact_dim
+        for idx, sets in contact_sets.items():
+            if not sets:
+                continue
+            with torch.no_grad():
+                codes = np.stack([
+                    self.contact_feature(torch.as_tensor(np.asarray(q, np.float32))[None])[0].double().numpy()
+                    for q in sets
+                ])
+            if codes.shape[1] != k:
+                raise ConfigError(f"contact features have {codes.shape[1]} values, the model's k is {k}")
+            self.objects[idx] = replace(
+                self.objects[idx], code_mean=codes.mean(axis=0), code_std=codes.std(axis=0)
+            )
+
     def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:
         """c = ReLU(fc1(PointNet(Q))): Q (B, Mc, 3) normalised, mask (B, Mc) bool or None → (B, k) ≥ 0."""
         return torch.relu(self.force.fc1(self.force.pointnet(Q, mask)))
