@@ -220,13 +220,18 @@ class DepthPoints:
     points: FloatArray
     index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     roi: Roi = field(default_factory=lambda: Roi(0, 0, 0, 0))
+    stride: int = 1
+    """Every ``stride``-th pixel of every ``stride``-th row of ``roi`` was back-projected; ``index`` counts in
+    that sub-grid."""
 
     @cached_property
     def pixels(self) -> NDArray[np.int64]:
         """(N, 2) int64 (u, v) of each point in the full image."""
-        w = max(self.roi.u1 - self.roi.u0, 1)
+        w = max(-(-(self.roi.u1 - self.roi.u0) // self.stride), 1)
         rows, cols = np.divmod(self.index, w)
-        return np.stack([cols + self.roi.u0, rows + self.roi.v0], axis=1).astype(np.int64)
+        return np.stack(
+            [cols * self.stride + self.roi.u0, rows * self.stride + self.roi.v0], axis=1
+        ).astype(np.int64)
 
 
 def depth_scale_for(depth: NDArray[Any], depth_scale_m: float | None) -> float:
@@ -250,12 +255,14 @@ def depth_to_points(
     roi: Roi | None = None,
     min_depth_m: float = 1e-3,
     max_depth_m: float = np.inf,
+    stride: int = 1,
 ) -> DepthPoints:
     """Back-project a depth image (H, W) to points (N, 3), metres, camera optical frame (vectorised).
 
     ``depth``: z-depth per pixel, uint16 millimetres or float metres (``depth_scale_m`` overrides: metres per
     unit). NaN, 0 and values outside ``[min_depth_m, max_depth_m]`` are invalid and dropped.
     ``roi``: back-project only this rectangle (pixel indices in the result still refer to the full image).
+    ``stride``: only every ``stride``-th pixel of every ``stride``-th row (a cheaper, sparser cloud).
     """
     d = np.asarray(depth)
     if d.ndim != 2:
@@ -265,11 +272,14 @@ def depth_to_points(
             f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics are {intrinsics.width}x{intrinsics.height}"
         )
     scale = depth_scale_for(d, depth_scale_m)
+    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
+        raise CalibrationError(f"depth_to_points: stride must be an integer >= 1, got {stride!r}")
+    stride = int(stride)
     r = roi or Roi(0, 0, intrinsics.width, intrinsics.height)
     if r.empty:
-        return DepthPoints(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), r)
-    full = r == Roi(0, 0, intrinsics.width, intrinsics.height)
-    sub = d if full else d[r.v0 : r.v1, r.u0 : r.u1]
+        return DepthPoints(np.zeros((0, 3)), np.zeros(0, dtype=np.int64), r, stride)
+    full = r == Roi(0, 0, intrinsics.width, intrinsics.height) and stride == 1
+    sub = d if full else d[r.v0 : r.v1 : stride, r.u0 : r.u1 : stride]
     # mask in the image's own dtype (float32 / uint16): NaN fails both comparisons
     if np.issubdtype(sub.dtype, np.integer):
         z = sub.ravel()
@@ -287,13 +297,13 @@ def depth_to_points(
         zv *= scale
     xt, yt = _ray_table(intrinsics)
     if not full:
-        xt = xt[r.v0 : r.v1, r.u0 : r.u1]
-        yt = yt[r.v0 : r.v1, r.u0 : r.u1]
+        xt = xt[r.v0 : r.v1 : stride, r.u0 : r.u1 : stride]
+        yt = yt[r.v0 : r.v1 : stride, r.u0 : r.u1 : stride]
     pts = np.empty((len(zv), 3))
     np.multiply(xt.ravel()[idx], zv, out=pts[:, 0])
     np.multiply(yt.ravel()[idx], zv, out=pts[:, 1])
     pts[:, 2] = zv
-    return DepthPoints(pts, idx.astype(np.int64, copy=False), r)
+    return DepthPoints(pts, idx.astype(np.int64, copy=False), r, stride)
 
 
 def project_points(points: ArrayLike, intrinsics: Intrinsics) -> FloatArray:

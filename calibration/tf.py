@@ -10,8 +10,6 @@ as ROS TF.
 
 from __future__ import annotations
 
-import bisect
-from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -43,43 +41,68 @@ class TransformRecordLike(Protocol):
     def static(self) -> bool: ...
 
 
-@dataclass
 class _Edge:
-    """One parent -> child edge: a constant transform (static) or a time series (dynamic)."""
+    """One parent -> child edge: a constant transform (static) or a time series (dynamic).
 
-    parent: str
-    child: str
-    static: RigidTransform | None = None
-    stamps: list[int] = field(default_factory=list)
-    translations: list[NDArray[np.float64]] = field(default_factory=list)
-    quats: list[NDArray[np.float64]] = field(default_factory=list)
-    _cache: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]] | None = None
+    The series lives in numpy buffers that grow by doubling, so appending a sample (the usual case: TF arrives
+    in time order) is O(1) and a lookup reads views, never rebuilding the whole series; quaternions are kept in
+    the hemisphere of their predecessor as they arrive, so interpolation takes the short way.
+    """
+
+    def __init__(self, parent: str, child: str, static: RigidTransform | None = None) -> None:
+        self.parent = parent
+        self.child = child
+        self.static = static
+        self._n = 0
+        self._ts = np.zeros(16, dtype=np.int64)
+        self._tr = np.zeros((16, 3))
+        self._q = np.zeros((16, 4))
+
+    @property
+    def stamps(self) -> NDArray[np.int64]:
+        """Buffered stamps (n,) int64 ns, increasing (a view)."""
+        return self._ts[: self._n]
+
+    def _grow(self) -> None:
+        cap = 2 * len(self._ts)
+        for name in ("_ts", "_tr", "_q"):
+            old = getattr(self, name)
+            new = np.zeros((cap, *old.shape[1:]), dtype=old.dtype)
+            new[: self._n] = old[: self._n]
+            setattr(self, name, new)
 
     def insert(self, stamp_ns: int, t: NDArray[np.float64], q: NDArray[np.float64]) -> None:
-        self._cache = None
-        if not self.stamps or stamp_ns > self.stamps[-1]:
-            self.stamps.append(stamp_ns)
-            self.translations.append(t)
-            self.quats.append(q)
+        n = self._n
+        q = np.asarray(q, dtype=np.float64)
+        if n == 0 or stamp_ns > self._ts[n - 1]:
+            if n == len(self._ts):
+                self._grow()
+            self._ts[n] = stamp_ns
+            self._tr[n] = t
+            self._q[n] = -q if n and float(np.dot(q, self._q[n - 1])) < 0 else q
+            self._n = n + 1
             return
-        i = bisect.bisect_left(self.stamps, stamp_ns)
-        if i < len(self.stamps) and self.stamps[i] == stamp_ns:  # same stamp again: the later record wins
-            self.translations[i] = t
-            self.quats[i] = q
-            return
-        self.stamps.insert(i, stamp_ns)
-        self.translations.insert(i, t)
-        self.quats.insert(i, q)
+        i = int(np.searchsorted(self._ts[:n], stamp_ns, side="left"))
+        if self._ts[i] == stamp_ns:  # same stamp again: the later record wins
+            self._tr[i] = t
+            self._q[i] = q
+        else:  # out of order: shift the tail (rare)
+            if n == len(self._ts):
+                self._grow()
+            self._ts[i + 1 : n + 1] = self._ts[i:n].copy()
+            self._tr[i + 1 : n + 1] = self._tr[i:n].copy()
+            self._q[i + 1 : n + 1] = self._q[i:n].copy()
+            self._ts[i], self._tr[i], self._q[i] = stamp_ns, t, q
+            self._n = n + 1
+        # re-establish the hemisphere chain from the changed sample on
+        qs = self._q[: self._n]
+        for k in range(max(i, 1), self._n):
+            if float(np.dot(qs[k], qs[k - 1])) < 0:
+                qs[k] = -qs[k]
 
     def arrays(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-        if self._cache is None:
-            q = np.array(self.quats)
-            # keep consecutive quaternions in the same hemisphere so interpolation takes the short way
-            for i in range(1, len(q)):
-                if np.dot(q[i], q[i - 1]) < 0:
-                    q[i] = -q[i]
-            self._cache = (np.array(self.stamps, dtype=np.int64), np.array(self.translations), q)
-        return self._cache
+        n = self._n
+        return self._ts[:n], self._tr[:n], self._q[:n]
 
     def at(
         self, stamps_ns: NDArray[np.int64], tolerance_ns: int, *, target: str, source: str
@@ -193,7 +216,7 @@ class TFBuffer:
             raise TFError(f"no transform {parent} -> {child} in the buffer")
         if e.static is not None:
             return None
-        return e.stamps[0], e.stamps[-1]
+        return int(e.stamps[0]), int(e.stamps[-1])
 
     def time_bounds(self, target: str, source: str) -> tuple[int, int] | None:
         """The stamps (first, last) in ns at which ``lookup(target, source, .)`` succeeds without tolerance:
@@ -211,8 +234,9 @@ class TFBuffer:
             for frame in chain[: chain.index(common)]:
                 e = self._edges[frame]
                 if e.static is None:
-                    lo = e.stamps[0] if lo is None else max(lo, e.stamps[0])
-                    hi = e.stamps[-1] if hi is None else min(hi, e.stamps[-1])
+                    first, last = int(e.stamps[0]), int(e.stamps[-1])
+                    lo = first if lo is None else max(lo, first)
+                    hi = last if hi is None else min(hi, last)
         if lo is None or hi is None:
             return None
         return lo, hi

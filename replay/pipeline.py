@@ -95,6 +95,11 @@ class ReplayOptions:
     must stay inside it."""
     progress: bool = True
     """Show a progress bar on stderr."""
+    deflection_scale_m: float | None = None
+    """The deflection (m) shown in the outputs' top colour; None: 5 % of the tool's length."""
+    concurrent_write: bool = True
+    """Without smoothing, write the outputs in a background thread while the frames are estimated (with
+    ``--smooth rts`` they are written after the smoother)."""
     threads: int | None = 1
     """torch threads during the replay (restored after); None: leave torch's setting. The per-frame problems are
     small (a few hundred points): one thread was fastest here (18.7 frames/s against 17.0 with two, and 11.5 with
@@ -147,6 +152,10 @@ class FrameResult:
     estimate: Any
     note: str = ""
     wrench_frame_id: str = ""
+    T_world_object: F64 | None = None
+    """(4, 4) pose of the object frame in its TF tree's root at the frame's stamp, None where TF has none."""
+    T_world_camera: F64 | None = None
+    """(4, 4) pose of the depth camera's frame in the same root, None where TF has none."""
 
 
 @dataclass(frozen=True)
@@ -173,6 +182,8 @@ class ReplayReport:
     accuracy: dict[str, float] | None
     outputs: dict[str, str]
     options: dict[str, Any]
+    evaluation_s: float = 0.0
+    """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -256,6 +267,19 @@ def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.
     )
 
 
+def _check_outputs(log: Path, opts: ReplayOptions) -> None:
+    """Refuse, before any work, an output whose folder does not exist or that would replace the input log."""
+    for flag, path in (("--rrd", opts.rrd), ("--mcap", opts.mcap), ("--json", opts.json_report),
+                       ("--png", opts.png_report)):
+        if path is None:
+            continue
+        p = Path(path)
+        if not p.parent.is_dir():
+            raise ReplayError(f"{flag} {p}: the output directory {p.parent} does not exist")
+        if p.exists() and (p.resolve() == log.resolve() or log.resolve() in p.resolve().parents):
+            raise ReplayError(f"{flag} {p}: the output would overwrite the input log {log}")
+
+
 def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags: dict[str, int],
                    times: StageTimes) -> FrameResult:
     """Crop the object cloud and compensate the wrench of one frame, then estimate its shape."""
@@ -280,6 +304,7 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
     except CalibrationError as exc:  # TF not connected / not yet buffered at this stamp
         note = f"no object cloud: {exc}"
         flag("no_tf")
+    T_world_object, T_world_camera = _world_poses(pre, frame)
     t1 = time.perf_counter()
     times.crop += t1 - t0
 
@@ -318,7 +343,26 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
         estimate=est,
         note=note,
         wrench_frame_id=w_frame,
+        T_world_object=T_world_object,
+        T_world_camera=T_world_camera,
     )
+
+
+def _world_poses(pre: SessionPreprocessor, frame: Frame) -> tuple[F64 | None, F64 | None]:
+    """The object's and the camera's poses (4, 4) in the object's TF root at the frame's stamp (for Rerun)."""
+    tf = pre.tf
+    obj = pre.config.object_frame
+    try:
+        root = tf.root_of(obj)
+    except CalibrationError:
+        return None, None
+    out: list[F64 | None] = []
+    for child in (obj, str(getattr(frame.depth, "frame_id", "") or "").strip("/")):
+        try:
+            out.append(tf.lookup(root, child, frame.stamp_ns).matrix if child else None)
+        except CalibrationError:
+            out.append(None)
+    return out[0], out[1]
 
 
 def aligned_frames(source: Any, selection: Any, options: ReplayOptions) -> tuple[Iterator[Frame], Any]:
@@ -336,9 +380,10 @@ def aligned_frames(source: Any, selection: Any, options: ReplayOptions) -> tuple
 def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scale_m: float) -> dict[str, float]:
     """Accuracy of the estimates against the simulator's sidecar (matched by the frames' log times).
 
-    ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between the estimated
-    deformed surface vertices and the true deformed surface (the sidecar's dense ``surface_points_m``, else its
-    vertices), in the model's normalised frame (÷ ``scale_m``²);
+    ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between area-uniform
+    samples of the estimated deformed mesh and the true deformed surface (the sidecar's dense
+    ``surface_points_m``, else its vertices; as many samples on each side), in the model's normalised frame
+    (÷ ``scale_m``²);
     ``deflection_err_m_mean``: mean over frames and true surface vertices of ‖estimated − true deflection‖ (m),
     the estimate taken at the nominal vertex nearest each true vertex; ``tip_deflection_err_m_mean``: the same
     at the tip vertex (m); ``tip_deflection_m_mean``: the mean true tip deflection (m), for scale. Every frame
@@ -347,6 +392,7 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
     """
     from scipy.spatial import cKDTree
 
+    from virdo_est.meshing import SurfaceMesh, sample_surface
     from virdo_est.metrics import chamfer_distance
 
     with np.load(truth_path, allow_pickle=False) as z:
@@ -379,7 +425,13 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
             est_nominal = verts - np.asarray(est.deflection_m, dtype=np.float64)
             nn = cKDTree(est_nominal).query(nominal)[1].astype(np.int64)
         tv = np.asarray(true_v[i], dtype=np.float64)
-        cds.append(float(chamfer_distance(verts / scale_m, tv / scale_m)))
+        faces = np.asarray(est.faces)
+        est_mesh = SurfaceMesh((verts / scale_m).astype(np.float32), faces.astype(np.int32))
+        est_pts = (
+            sample_surface(est_mesh, len(tv), rng=np.random.default_rng(i), mode="area").astype(np.float64)
+            if len(faces) else verts / scale_m
+        )
+        cds.append(float(chamfer_distance(est_pts, tv / scale_m)))
         ed = np.asarray(est.deflection_m, dtype=np.float64)[nn]
         td = np.asarray(true_d[i], dtype=np.float64)
         derr.append(float(np.linalg.norm(ed - td, axis=1).mean()))
@@ -471,16 +523,21 @@ def replay_log(log_path: str | os.PathLike[str], options: ReplayOptions | None =
     :class:`ReplayReport` (also written as JSON when ``options.json_report`` is set). Raises
     :class:`~replay.errors.ReplayError` (or another domain error) with a one-line message for bad input.
     """
+    import contextlib
+
     import torch
+    from threadpoolctl import threadpool_limits
 
     opts = options or ReplayOptions()
     previous = torch.get_num_threads()
-    if opts.threads is not None:
-        torch.set_num_threads(max(1, opts.threads))
-    try:
+    with contextlib.ExitStack() as stack:
+        if opts.threads is not None:
+            torch.set_num_threads(max(1, opts.threads))
+            stack.callback(torch.set_num_threads, previous)
+            # numpy's BLAS pool too: its idle threads spin, and with the writer process on the other core they
+            # took the CPU from the estimator (22 against 32 frames/s here)
+            stack.enter_context(threadpool_limits(limits=max(1, opts.threads)))
         return _replay_log(Path(log_path), opts)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
@@ -493,6 +550,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     log = log_path
     if not log.exists():
         raise ReplayError(f"{log}: no such log file or folder")
+    _check_outputs(log, opts)
     wall0 = time.perf_counter()
     times = StageTimes()
 
@@ -549,24 +607,43 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
             ft = FTCalibration(bias_force_N=np.zeros(3), bias_torque_Nm=np.zeros(3))
         pre = SessionPreprocessor(calibration=calib_file, ft=ft, config=pre_config)
         estimator = Estimator(model, object=obj_name, config=EstimatorConfig())
+        deflection_scale = opts.deflection_scale_m or 0.05 * float(np.ptp(nominal_m, axis=0).max())
+        writing = opts.rrd is not None or opts.mcap is not None
+        writer = None
+        if writing and opts.smooth == "none" and opts.concurrent_write:
+            from replay.writeout import ConcurrentWriter
+
+            writer = ConcurrentWriter(log, selection=selection, options=opts, object_frame=object_frame,
+                                      deflection_scale_m=deflection_scale)
+        from replay.writeout import frame_output
         flags: dict[str, int] = {}
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
-        t_read = time.perf_counter()
-        frames_iter, stats = aligned_frames(source, selection, opts)
-        while True:
-            try:
-                frame = next(frames_iter)
-            except StopIteration:
-                break
-            t_got = time.perf_counter()
-            times.read += t_got - t_read
-            results.append(_process_frame(frame, pre, estimator, flags, times))
-            bar.update(1)
+        try:
             t_read = time.perf_counter()
-        bar.close()
+            frames_iter, stats = aligned_frames(source, selection, opts)
+            while True:
+                try:
+                    frame = next(frames_iter)
+                except StopIteration:
+                    break
+                t_got = time.perf_counter()
+                times.read += t_got - t_read
+                results.append(_process_frame(frame, pre, estimator, flags, times))
+                if writer is not None:
+                    t_put = time.perf_counter()
+                    writer.put(frame_output(results[-1], object_frame=object_frame))
+                    times.write += time.perf_counter() - t_put  # only the time the estimator waits for it
+                bar.update(1)
+                t_read = time.perf_counter()
+            if not results:
+                raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        finally:
+            bar.close()
         align_stats = dict(stats.as_dict())
-    if not results:
-        raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
 
     if opts.smooth == "rts":
         t0 = time.perf_counter()
@@ -575,27 +652,28 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         times.smooth += time.perf_counter() - t0
 
     outputs: dict[str, str] = {}
+    writer_busy: float | None = None
     t0 = time.perf_counter()
-    if opts.rrd is not None or opts.mcap is not None:
+    if writer is not None:
+        outputs.update(writer.finish())
+        writer_busy = writer.busy_s
+    elif writing:
         from replay.writeout import write_outputs
 
         outputs.update(
-            write_outputs(
-                log,
-                results,
-                selection=selection,
-                options=opts,
-                object_frame=object_frame,
-                tf=pre.tf,
-            )
+            write_outputs(log, [frame_output(r, object_frame=object_frame) for r in results], selection=selection,
+                          options=opts, object_frame=object_frame, deflection_scale_m=deflection_scale)
         )
     times.write += time.perf_counter() - t0
 
+    # the comparison with the truth is evaluation, not replay: timed apart (``evaluation_s``), outside wall_s
     accuracy = None
     scale_m = float(model.objects[obj_index].scale_m)
+    t_eval = time.perf_counter()
     if truth is not None:
         accuracy = accuracy_against_truth(results, Path(truth), scale_m=scale_m)
         outputs["truth"] = str(truth)
+    evaluation_s = time.perf_counter() - t_eval
     if opts.png_report is not None:
         t0 = time.perf_counter()
         write_png_report(
@@ -604,7 +682,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         outputs["png"] = str(opts.png_report)
         times.write += time.perf_counter() - t0
 
-    wall = time.perf_counter() - wall0
+    wall = time.perf_counter() - wall0 - evaluation_s
     duration = (results[-1].log_time_ns - results[0].log_time_ns) / 1e9 if len(results) > 1 else 0.0
     # the recording's duration counts one frame period past the last frame
     if len(results) > 1:
@@ -619,7 +697,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         fps=len(results) / wall if wall > 0 else math.inf,
         realtime_factor=duration / wall if wall > 0 else math.inf,
         duration_s=duration,
-        stage_s=asdict(times),
+        stage_s={**asdict(times), **({"writer_process": writer_busy} if writer_busy is not None else {})},
         align=align_stats,
         object=obj_name,
         object_frame=object_frame,
@@ -631,6 +709,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         accuracy=accuracy,
         outputs=outputs,
         options=_options_dict(opts),
+        evaluation_s=evaluation_s,
     )
     if opts.json_report is not None:
         atomic_write(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")

@@ -9,13 +9,13 @@ passes), the cropped cloud, the deformed mesh and the plots. Both sinks write at
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calibration import CalibrationError, TFBuffer
 from replay.errors import ReplayError
 from replay.sinks import FrameOutput
 
@@ -24,29 +24,10 @@ if TYPE_CHECKING:
     from replay.topics import TopicSelection
 
 
-def frame_output(
-    result: FrameResult,
-    *,
-    object_frame: str,
-    depth: Any = None,
-    K: Any = None,
-    tf: TFBuffer | None = None,
-) -> FrameOutput:
-    """One :class:`FrameOutput` from a frame's result (and, for Rerun, its depth image and the TF buffer)."""
+def frame_output(result: FrameResult, *, object_frame: str) -> FrameOutput:
+    """One :class:`FrameOutput` from a frame's result (without the depth image: see :func:`with_depth`)."""
     est = result.estimate
     status = getattr(est.status, "value", str(est.status))
-    T_world_object = T_world_camera = None
-    camera_frame = ""
-    depth_m = None
-    if tf is not None:
-        root = tf.root_of(object_frame)
-        with contextlib.suppress(CalibrationError):
-            T_world_object = tf.lookup(root, object_frame, result.stamp_ns).matrix
-        if depth is not None:
-            camera_frame = depth.frame_id
-            depth_m = depth.depth_m
-            with contextlib.suppress(CalibrationError):
-                T_world_camera = tf.lookup(root, camera_frame, result.stamp_ns).matrix
     return FrameOutput(
         index=result.index,
         log_time_ns=result.log_time_ns,
@@ -67,42 +48,74 @@ def frame_output(
         tip_deflection_m=np.asarray(est.tip_deflection_m, dtype=np.float64),
         reason=str(est.reason or result.note),
         cloud_m=result.cloud_m,
-        depth_m=depth_m,
-        K=K,
-        camera_frame_id=camera_frame,
-        T_world_object=T_world_object,
-        T_world_camera=T_world_camera,
+        T_world_object=result.T_world_object,
+        T_world_camera=result.T_world_camera,
     )
+
+
+def with_depth(out: FrameOutput, depth: Any, K: Any) -> FrameOutput:
+    """``out`` with its frame's depth image (a :class:`~replay.records.DepthImage`) and intrinsics (3, 3) for
+    Rerun: a 16UC1 image as recorded, any other as float32 metres."""
+    raw = np.asarray(depth.pixels)
+    if raw.dtype == np.uint16 and depth.depth_scale_m > 0:
+        return replace(out, depth_raw=raw, depth_units_per_m=1.0 / float(depth.depth_scale_m), K=K,
+                       camera_frame_id=depth.frame_id)
+    return replace(out, depth_m=depth.depth_m, K=K, camera_frame_id=depth.frame_id)
+
+
+@dataclass(frozen=True)
+class WriteOptions:
+    """What the writing pass needs of the replay's options (light to send to the writer process)."""
+
+    rrd: Path | None
+    mcap: Path | None
+    time_source: str = "header"
+    max_frames: int | None = None
+
+    @classmethod
+    def of(cls, options: Any) -> WriteOptions:
+        """From a ``ReplayOptions``."""
+        return cls(options.rrd, options.mcap, options.time_source, options.max_frames)
+
+
+def _aligned_frames(source: Any, selection: Any, options: Any) -> Iterator[Any]:
+    """As ``replay.pipeline.aligned_frames`` (not imported here: the writer process needs no torch)."""
+    import itertools
+
+    from replay import align
+
+    frames = align.frames(source, selection, time_source=options.time_source)
+    return frames if options.max_frames is None else itertools.islice(frames, options.max_frames)
 
 
 def write_outputs(
     log: Path,
-    results: Sequence[FrameResult],
+    results: Iterable[FrameOutput],
     *,
     selection: TopicSelection,
-    options: ReplayOptions,
+    options: WriteOptions | ReplayOptions,
     object_frame: str,
-    tf: TFBuffer,
+    deflection_scale_m: float | None,
 ) -> dict[str, str]:
-    """Write the annotated log (``options.mcap``) and the Rerun recording (``options.rrd``) in one pass."""
-    from replay.pipeline import aligned_frames
+    """Write the annotated log (``options.mcap``) and the Rerun recording (``options.rrd``) in one pass.
+
+    ``results``: the frames' outputs (:func:`frame_output`) in frame order — a list, or a stream that yields
+    each one as the estimator finishes it (the pipeline's concurrent writer); frames of the log without one are
+    left out of the outputs. ``deflection_scale_m``: the deflection that gets the top colour (None: per frame).
+    """
     from replay.sinks import McapAnnotator, RerunSink
     from replay.sources import open_log
 
     outputs: dict[str, str] = {}
-    by_index = {r.index: r for r in results}
-    deflection_scale = max(
-        (float(getattr(r.estimate, "max_deflection_m", 0.0)) for r in results), default=0.0
-    ) or None
     with contextlib.ExitStack() as stack:
         mcap = (
-            stack.enter_context(McapAnnotator(log, options.mcap, deflection_scale_m=deflection_scale))
+            stack.enter_context(McapAnnotator(log, options.mcap, deflection_scale_m=deflection_scale_m))
             if options.mcap is not None
             else None
         )
         rrd = (
             stack.enter_context(
-                RerunSink(options.rrd, recording_id=f"virdo-est:{log.name}", deflection_scale_m=deflection_scale)
+                RerunSink(options.rrd, recording_id=f"virdo-est:{log.name}", deflection_scale_m=deflection_scale_m)
             )
             if options.rrd is not None
             else None
@@ -110,30 +123,207 @@ def write_outputs(
         if rrd is None:
             for r in results:
                 assert mcap is not None
-                mcap.write(frame_output(r, object_frame=object_frame))
+                mcap.write(r)
         else:
+            pending = iter(results)
+            res = next(pending, None)
             with open_log(log) as source:
-                frames, _stats = aligned_frames(source, selection, options)
+                frames = _aligned_frames(source, selection, options)
                 for frame in frames:
-                    res = by_index.get(frame.index)
                     if res is None:
+                        break
+                    if frame.index < res.index:
                         continue
-                    if res.log_time_ns != frame.log_time_ns:
+                    if frame.index > res.index or res.log_time_ns != frame.log_time_ns:
                         raise ReplayError(
-                            f"{log}: frame {frame.index} aligned differently on the second pass (log time "
+                            f"{log}: frame {res.index} aligned differently on the second pass (log time "
                             f"{frame.log_time_ns} vs {res.log_time_ns}); is the log being written to?"
                         )
                     K = None
                     if frame.camera_info is not None:
                         K = np.asarray(frame.camera_info.K, dtype=np.float64).reshape(3, 3)
-                    out = frame_output(
-                        res, object_frame=object_frame, depth=frame.depth, K=K, tf=tf
-                    )
+                    out = with_depth(res, frame.depth, K)
                     rrd.write(out)
                     if mcap is not None:
                         mcap.write(out)
+                    res = next(pending, None)
+            if res is not None:
+                raise ReplayError(f"{log}: frame {res.index} was not found on the second pass")
     if options.mcap is not None:
         outputs["mcap"] = str(options.mcap)
     if options.rrd is not None:
         outputs["rrd"] = str(options.rrd)
     return outputs
+
+
+_END = "end"
+_ABORT = "abort"
+
+
+class _Abort(Exception):  # noqa: N818 (a signal, not an error)
+    """The pipeline failed or went away: the writer stops and its sinks remove their partial files."""
+
+
+def writer_worker_main() -> int:
+    """The writer process of :class:`ConcurrentWriter` (``python -m replay.writeout``).
+
+    Reads from stdin one pickled ``(log, selection, options, object_frame, deflection_scale_m)`` header, then
+    the frames' results, then ``"end"`` (or ``"abort"``; end of file counts as abort: the pipeline died);
+    answers on stdout with one pickled ``("ok", outputs, busy_s)`` or ``("error", message, busy_s)``. The pipe is
+    private to the two processes of one replay.
+    """
+    import pickle
+    import sys
+    import time
+
+    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    t0 = time.perf_counter()
+
+    def answer(*msg: Any) -> int:
+        pickle.dump((*msg, time.perf_counter() - t0), out)
+        out.flush()
+        return 0
+
+    try:
+        log, selection, options, object_frame, scale = pickle.load(inp)
+    except (EOFError, pickle.UnpicklingError, ValueError) as exc:
+        return answer("error", f"bad header from the pipeline: {exc}")
+
+    ended = False  # the pipeline's "end"/"abort" has been read
+
+    def stream() -> Iterator[FrameOutput]:
+        nonlocal ended
+        while True:
+            try:
+                item = pickle.load(inp)
+            except EOFError:
+                ended = True
+                raise _Abort from None
+            if isinstance(item, str):
+                ended = True
+                if item == _END:
+                    return
+                raise _Abort
+            yield item
+
+    try:
+        outputs = write_outputs(log, stream(), selection=selection, options=options, object_frame=object_frame,
+                                deflection_scale_m=scale)
+    except _Abort:
+        return 1
+    except Exception as exc:  # reported to the pipeline, which raises it as a ReplayError
+        msg = str(exc) if isinstance(exc, ReplayError) else f"{type(exc).__name__}: {exc}"
+        answer("error", msg)
+        with contextlib.suppress(EOFError, pickle.UnpicklingError):
+            while not ended and not isinstance(pickle.load(inp), str):  # let the pipeline's feeder finish
+                pass
+        return 0
+    return answer("ok", outputs)
+
+
+class ConcurrentWriter:
+    """:func:`write_outputs` in a second process, fed one result at a time as the estimator produces them.
+
+    The writing pass (re-reading the log for its depth images and input messages, compressing, encoding for
+    Rerun) then runs on the second core while the frames are estimated. A thread was tried first: it made the
+    replay slower (22 against 29 frames/s here: the crop and the writer contend for the GIL). The process is a
+    fresh interpreter (``python -m replay.writeout``) fed through a pipe by a feeder thread, so the caller's
+    script is never re-imported (as ``multiprocessing``'s spawn would) and no torch or OpenMP state is forked.
+    ``put`` blocks when ``max_pending`` results wait (bounded memory); ``finish`` waits for the outputs and
+    raises the writer's error as a :class:`ReplayError`; ``abort`` stops the writer, whose sinks then delete
+    their partial files — also when the pipeline's process dies (the writer reads end of file and aborts).
+    """
+
+    def __init__(
+        self,
+        log: Path,
+        *,
+        selection: TopicSelection,
+        options: ReplayOptions,
+        object_frame: str,
+        deflection_scale_m: float | None,
+        max_pending: int = 32,
+    ) -> None:
+        import os
+        import pickle
+        import queue
+        import subprocess
+        import sys
+        import threading
+
+        env = dict(os.environ)
+        env.setdefault("OMP_NUM_THREADS", "1")  # one core for the writer: the estimator has the other
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        root = str(Path(__file__).resolve().parents[1])  # this checkout first, as in the pipeline's process
+        env["PYTHONPATH"] = os.pathsep.join([root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "replay.writeout"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
+        )
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
+        self._feed_error: BaseException | None = None
+        self.busy_s = 0.0
+        self._closed = False
+        header = (log, selection, WriteOptions.of(options), object_frame, deflection_scale_m)
+
+        def feed() -> None:
+            assert self._proc.stdin is not None
+            try:
+                pickle.dump(header, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                while True:
+                    item = self._queue.get()
+                    pickle.dump(item, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                    if isinstance(item, str):
+                        self._proc.stdin.flush()
+                        return
+            except (BrokenPipeError, OSError) as exc:  # the writer died; finish() reports its answer or exit
+                self._feed_error = exc
+                while not isinstance(self._queue.get(), str):  # keep put() from blocking forever
+                    pass
+
+        self._feeder = threading.Thread(target=feed, name="virdo-est-writer-feed", daemon=True)
+        self._feeder.start()
+
+    def put(self, output: FrameOutput) -> None:
+        """Queue one frame's output (:func:`frame_output`, in frame order; the writer process then needs no
+        torch or estimator import to unpickle it)."""
+        if self._closed:
+            raise ReplayError("ConcurrentWriter.put after finish/abort")
+        self._queue.put(output)
+
+    def finish(self) -> dict[str, str]:
+        """Wait for the writer; the written outputs (or its error, raised as a :class:`ReplayError`)."""
+        import pickle
+
+        self._closed = True
+        self._queue.put(_END)
+        self._feeder.join()
+        assert self._proc.stdout is not None
+        try:
+            kind, payload, busy = pickle.load(self._proc.stdout)
+        except (EOFError, pickle.UnpicklingError):
+            code = self._proc.wait()
+            raise ReplayError(f"the writer process stopped without an answer (exit code {code})") from None
+        self._proc.wait()
+        self.busy_s = float(busy)
+        if kind != "ok":
+            raise ReplayError(f"writing the outputs failed: {payload}")
+        return dict(payload)
+
+    def abort(self) -> None:
+        """Stop the writer and wait for it to remove its partial files."""
+        import subprocess
+
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_ABORT)
+        self._feeder.join(timeout=30)
+        try:
+            self._proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+
+
+if __name__ == "__main__":
+    raise SystemExit(writer_worker_main())

@@ -45,7 +45,9 @@ class FrameOutput:
     Wrench: the compensated contact wrench used, ``wrench_force_N`` (3,), ``wrench_torque_Nm`` (3,) in
     ``wrench_frame_id`` (None when the frame had no F/T).
     Optional, for the Rerun view: ``cloud_m`` (N, 3) float32 cropped object cloud in ``frame_id``;
-    ``depth_m`` (H, W) float32 metres with ``K`` (3, 3) intrinsics and ``camera_frame_id``;
+    ``depth_m`` (H, W) float32 metres with ``K`` (3, 3) intrinsics and ``camera_frame_id``, or instead the
+    recorded integer image ``depth_raw`` (H, W) uint16 with ``depth_units_per_m`` (1000 for millimetres: half
+    the bytes to encode, no conversion);
     ``T_world_object`` and ``T_world_camera`` (4, 4) float64 poses in the world frame.
     """
 
@@ -73,6 +75,8 @@ class FrameOutput:
     camera_frame_id: str = ""
     T_world_object: NDArray[np.float64] | None = None
     T_world_camera: NDArray[np.float64] | None = None
+    depth_raw: NDArray[np.uint16] | None = None
+    depth_units_per_m: float = 1000.0
 
     def __post_init__(self) -> None:
         i = self.index
@@ -95,6 +99,10 @@ class FrameOutput:
             s(self, "cloud_m", _arr("cloud_m", self.cloud_m, (None, 3), np.float32, i))
         if self.depth_m is not None:
             s(self, "depth_m", _arr("depth_m", self.depth_m, (None, None), np.float32, i))
+        if self.depth_raw is not None:
+            s(self, "depth_raw", _arr("depth_raw", self.depth_raw, (None, None), np.uint16, i))
+            if not (np.isfinite(self.depth_units_per_m) and self.depth_units_per_m > 0):
+                raise ReplayError(f"FrameOutput {i}: depth_units_per_m must be > 0, got {self.depth_units_per_m}")
         if self.K is not None:
             s(self, "K", _arr("K", self.K, (3, 3), np.float64, i))
         for name in ("T_world_object", "T_world_camera"):

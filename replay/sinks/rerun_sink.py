@@ -96,6 +96,9 @@ class RerunSink:
             self._rec.flush()
             self._rec.disconnect()
             if exc_type is None:
+                umask = os.umask(0)  # mkstemp made it 0600: give the recording the usual mode
+                os.umask(umask)
+                os.chmod(self._tmp, 0o666 & ~umask)
                 os.replace(self._tmp, self.path)
         finally:
             with contextlib.suppress(OSError):
@@ -112,15 +115,18 @@ class RerunSink:
 
         if out.T_world_camera is not None:
             rec.log("world/camera", _transform(out.T_world_camera))
-        if out.K is not None and out.depth_m is not None:
-            h, w = out.depth_m.shape
+        image = out.depth_raw if out.depth_raw is not None else out.depth_m
+        if out.K is not None and image is not None:
+            h, w = image.shape
             if self._K is None or not np.array_equal(self._K, out.K):
                 self._K = out.K.copy()
                 rec.log(
                     "world/camera/depth",
                     rr.Pinhole(image_from_camera=out.K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF),
                 )
-        if out.depth_m is not None:
+        if out.depth_raw is not None:  # as recorded (0 = no depth)
+            rec.log("world/camera/depth", rr.DepthImage(out.depth_raw, meter=float(out.depth_units_per_m)))
+        elif out.depth_m is not None:
             depth = np.where(np.isfinite(out.depth_m), out.depth_m, 0.0).astype(np.float32)
             rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
 

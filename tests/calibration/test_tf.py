@@ -148,3 +148,35 @@ def test_tf_rejects_loops_and_two_parents() -> None:
         buf.add(rec("camera", "gripper", RigidTransform(), static=True))
     with pytest.raises(CalibrationError, match="loop"):
         buf.add(rec("gripper", "base", RigidTransform(), static=True))
+
+
+def test_tf_long_series_in_any_order_and_sign_gives_the_same_lookups() -> None:
+    """A long dynamic series (past the buffers' growth steps), inserted in time order or shuffled and with random
+    quaternion signs, interleaved with lookups (as the pipeline does), answers the same as the exact slerp."""
+    rng = np.random.default_rng(4)
+    n = 300
+    stamps = np.arange(n, dtype=np.int64) * 10_000_000
+    rotvecs = np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0)
+    trans = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
+    Ts = [RigidTransform(Rotation.from_rotvec(r), t) for r, t in zip(rotvecs, trans, strict=True)]
+    queries = stamps[:-1] + 3_000_000
+    expected = []
+    for k in range(n - 1):
+        a = 0.3
+        r0, r1 = Ts[k].rotation, Ts[k + 1].rotation
+        r = r0 * Rotation.from_rotvec((r0.inv() * r1).as_rotvec() * a)
+        expected.append((r, (1 - a) * Ts[k].translation + a * Ts[k + 1].translation))
+    for order in (np.arange(n), rng.permutation(n)):
+        tf = TFBuffer()
+        for j, i in enumerate(order):
+            q = Ts[i].quaternion_xyzw * (-1.0 if rng.random() < 0.5 else 1.0)
+            tf.add(rec("base", "flange", RigidTransform(Rotation.from_quat(q), Ts[i].translation), int(stamps[i])))
+            if j % 37 == 0 and j > 1:  # lookups between inserts must not leave a stale cache behind
+                lo, hi = tf.time_range("base", "flange")
+                tf.lookup("base", "flange", (lo + hi) // 2)
+        assert tf.time_range("base", "flange") == (int(stamps[0]), int(stamps[-1]))
+        for k in range(0, n - 1, 7):
+            got = tf.lookup("base", "flange", int(queries[k]))
+            r, t = expected[k]
+            assert (got.rotation.inv() * r).magnitude() < 1e-9
+            assert np.allclose(got.translation, t, atol=1e-12)

@@ -237,3 +237,55 @@ def test_log_without_depth_is_named_before_the_model(shared_fixtures: Path) -> N
     assert "no depth topic" in result.output
     assert str(bag) in result.output
     assert _digest(bag) == before
+
+
+def _estimate_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        return [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(fh).iter_messages()
+                if c.topic.startswith("/virdo_est/")]
+
+
+def test_concurrent_writer_gives_the_outputs_of_the_sequential_one(sessions: dict[str, SessionInfo],
+                                                                    tmp_path: Path) -> None:
+    """The writer process (the default without smoothing) and the in-process writing pass write the same estimate
+    messages, byte for byte, and Rerun recordings with the same entities."""
+    from rerun.chunk import RrdReader
+
+    info = sessions["mcap"]
+    outs = {}
+    for mode in (True, False):
+        o = {"rrd": tmp_path / f"{mode}.rrd", "mcap": tmp_path / f"{mode}.mcap"}
+        rep = replay_log(info.log_path, ReplayOptions(model=MODEL, rrd=o["rrd"], mcap=o["mcap"], progress=False,
+                                                      max_frames=10, concurrent_write=mode))
+        assert ("writer_process" in rep.stage_s) is mode
+        outs[mode] = o
+    a, b = _estimate_messages(outs[True]["mcap"]), _estimate_messages(outs[False]["mcap"])
+    assert len(a) > 10
+    assert a == b
+    ents = [set(RrdReader(outs[m]["rrd"]).store().schema().entity_paths()) for m in (True, False)]
+    assert ents[0] == ents[1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["False.mcap", "False.rrd", "True.mcap", "True.rrd"]
+
+
+def test_a_failing_writer_process_is_one_error_and_leaves_no_partial_file(sessions: dict[str, SessionInfo],
+                                                                          tmp_path: Path) -> None:
+    """The Rerun output is a folder (so the writer process's final rename fails): one ReplayError naming the
+    failure, and neither output nor any temporary file is left behind."""
+    blocker = tmp_path / "out.rrd"
+    blocker.mkdir()
+    (blocker / "keep").write_text("x")
+    with pytest.raises(ReplayError, match="writing the outputs failed"):
+        replay_log(sessions["mcap"].log_path, ReplayOptions(model=MODEL, rrd=blocker, mcap=tmp_path / "out.mcap",
+                                                            progress=False, max_frames=6))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.rrd"]
+    assert [p.name for p in blocker.iterdir()] == ["keep"]
+
+
+def test_outputs_are_checked_before_any_work(sessions: dict[str, SessionInfo], tmp_path: Path) -> None:
+    log = sessions["mcap"].log_path
+    with pytest.raises(ReplayError, match=r"--rrd .*the output directory .* does not exist"):
+        replay_log(log, ReplayOptions(model=MODEL, rrd=tmp_path / "no" / "x.rrd", progress=False))
+    with pytest.raises(ReplayError, match="would overwrite the input log"):
+        replay_log(log, ReplayOptions(model=MODEL, mcap=log, progress=False))
