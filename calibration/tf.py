@@ -10,6 +10,7 @@ as ROS TF.
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -53,6 +54,7 @@ class _Edge:
         self.parent = parent
         self.child = child
         self.static = static
+        self._static_q: NDArray[np.float64] | None = None
         self._n = 0
         self._ts = np.zeros(16, dtype=np.int64)
         self._tr = np.zeros((16, 3))
@@ -104,6 +106,31 @@ class _Edge:
         n = self._n
         return self._ts[:n], self._tr[:n], self._q[:n]
 
+    def at_one(
+        self, stamp_ns: int, tolerance_ns: int, *, target: str, source: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Quaternion (4,) xyzw and translation (3,) of ``T_parent_child`` at one stamp (see :meth:`at`)."""
+        if self.static is not None:
+            if self._static_q is None:
+                self._static_q = np.asarray(self.static.rotation.as_quat(), dtype=np.float64)
+            return self._static_q, np.asarray(self.static.translation, dtype=np.float64)
+        n = self._n
+        ts = self._ts
+        lo, hi = int(ts[0]), int(ts[n - 1])
+        if stamp_ns < lo - tolerance_ns or stamp_ns > hi + tolerance_ns:
+            raise TFError(
+                f"cannot look up {target} <- {source} at stamp {stamp_ns} ns: "
+                f"transform {self.parent} -> {self.child} is buffered only for [{lo}, {hi}] ns "
+                f"({n} samples; tolerance {tolerance_ns} ns)"
+            )
+        s = min(max(stamp_ns, lo), hi)
+        if n == 1:
+            return self._q[0], self._tr[0]
+        j = min(max(int(np.searchsorted(ts[:n], s, side="right")), 1), n - 1)
+        i = j - 1
+        a = (s - int(ts[i])) / float(int(ts[j]) - int(ts[i]))
+        return _q_slerp(self._q[i], self._q[j], a), self._tr[i] * (1.0 - a) + self._tr[j] * a
+
     def at(
         self, stamps_ns: NDArray[np.int64], tolerance_ns: int, *, target: str, source: str
     ) -> tuple[Rotation, NDArray[np.float64]]:
@@ -139,6 +166,43 @@ class _Edge:
         return rot, trans
 
 
+def _q_mul(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Hamilton product a ⊗ b of xyzw quaternions (the rotation b, then a)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ])
+
+
+def _q_conj(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.array([-q[0], -q[1], -q[2], q[3]])
+
+
+def _q_rotate(q: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """v (3,) rotated by the unit xyzw quaternion q."""
+    u = q[:3]
+    t = 2.0 * np.cross(u, v)
+    return np.asarray(v + q[3] * t + np.cross(u, t), dtype=np.float64)
+
+
+def _q_slerp(q0: NDArray[np.float64], q1: NDArray[np.float64], a: float) -> NDArray[np.float64]:
+    """Geodesic interpolation from q0 (a = 0) to q1 (a = 1), unit xyzw quaternions in one hemisphere."""
+    d = float(np.dot(q0, q1))
+    if d < 0.0:
+        q1, d = -q1, -d
+    if d > 1.0 - 1e-12:
+        q = q0 + a * (q1 - q0)
+        return np.asarray(q / np.linalg.norm(q), dtype=np.float64)
+    theta = math.acos(min(d, 1.0))
+    sin_t = math.sin(theta)
+    q = (math.sin((1.0 - a) * theta) / sin_t) * q0 + (math.sin(a * theta) / sin_t) * q1
+    return np.asarray(q / np.linalg.norm(q), dtype=np.float64)
+
+
 class TFBuffer:
     """A buffer of TF edges forming a forest (each child has one parent).
 
@@ -151,6 +215,7 @@ class TFBuffer:
             raise CalibrationError(f"tolerance_ns must be >= 0, got {tolerance_ns}")
         self.tolerance_ns = int(tolerance_ns)
         self._edges: dict[str, _Edge] = {}  # keyed by child frame
+        self._frames: set[str] | None = None  # cache of every frame name
 
     # filling ----------------------------------------------------------------------------------------------
     def add(self, record: TransformRecordLike) -> None:
@@ -182,6 +247,7 @@ class TFBuffer:
                 raise CalibrationError(f"TF {parent} -> {child} would close a loop in the frame tree")
             edge = _Edge(parent, child)
             self._edges[child] = edge
+            self._frames = None
         if static:
             edge.static = transform
         else:
@@ -192,10 +258,14 @@ class TFBuffer:
     # queries ----------------------------------------------------------------------------------------------
     @property
     def frames(self) -> set[str]:
-        """Every frame name seen."""
-        out = set(self._edges)
-        out.update(e.parent for e in self._edges.values())
-        return out
+        """Every frame name seen (a new set)."""
+        return set(self._known_frames())
+
+    def _known_frames(self) -> set[str]:
+        if self._frames is None:
+            self._frames = set(self._edges)
+            self._frames.update(e.parent for e in self._edges.values())
+        return self._frames
 
     def parent_of(self, frame: str) -> str | None:
         """The parent of ``frame``, or None for a root."""
@@ -250,9 +320,39 @@ class TFBuffer:
         return True
 
     def lookup(self, target: str, source: str, stamp_ns: int) -> RigidTransform:
-        """``T_target_source`` at ``stamp_ns`` (int ns), slerp-interpolated between buffered samples."""
-        rot, trans = self.lookup_many(target, source, np.array([int(stamp_ns)], dtype=np.int64))
-        return RigidTransform(rot[0], trans[0])
+        """``T_target_source`` at ``stamp_ns`` (int ns), slerp-interpolated between buffered samples.
+
+        The single-stamp path works on quaternions in numpy (one scipy ``Rotation`` per call, against several
+        per edge in :meth:`lookup_many`: 3–5× faster, and the pipeline makes ~7 lookups per frame); the two
+        agree to 1e-12 (tested)."""
+        target, source = target.strip("/"), source.strip("/")
+        self._require(target, other=source)
+        self._require(source, other=target)
+        up_s, up_t = self._chain(source), self._chain(target)
+        on_t = set(up_t)
+        common = next((f for f in up_s if f in on_t), None)
+        if common is None:
+            raise TFError(f"frames {target!r} and {source!r} are not connected (roots {up_t[-1]!r} and {up_s[-1]!r})")
+        stamp = int(stamp_ns)
+        q_s, t_s = self._to_ancestor_one(up_s, common, stamp, target=target, source=source)  # T_common_source
+        q_t, t_t = self._to_ancestor_one(up_t, common, stamp, target=target, source=source)  # T_common_target
+        q_ti = _q_conj(q_t)
+        q = _q_mul(q_ti, q_s)
+        t = _q_rotate(q_ti, t_s - t_t)
+        return RigidTransform(Rotation.from_quat(q), t)
+
+    def _to_ancestor_one(
+        self, chain: list[str], ancestor: str, stamp: int, *, target: str, source: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        q = np.array([0.0, 0.0, 0.0, 1.0])
+        t = np.zeros(3)
+        for frame in chain:
+            if frame == ancestor:
+                break
+            q_e, t_e = self._edges[frame].at_one(stamp, self.tolerance_ns, target=target, source=source)
+            t = _q_rotate(q_e, t) + t_e  # T_parent_source = T_parent_frame @ T_frame_source
+            q = _q_mul(q_e, q)
+        return q, t
 
     def lookup_many(self, target: str, source: str, stamps_ns: ArrayLike) -> tuple[Rotation, NDArray[np.float64]]:
         """Vectorised :meth:`lookup`: rotations (N stacked) and translations (N, 3) of ``T_target_source``."""
@@ -275,8 +375,8 @@ class TFBuffer:
 
     # internals --------------------------------------------------------------------------------------------
     def _require(self, frame: str, *, other: str | None = None) -> None:
-        if frame not in self.frames:
-            known = ", ".join(sorted(self.frames)) or "none"
+        if frame not in self._known_frames():
+            known = ", ".join(sorted(self._known_frames())) or "none"
             extra = f" (looking up {frame!r} <-> {other!r})" if other is not None else ""
             raise TFError(f"unknown TF frame {frame!r}{extra}; known frames: {known}")
 
@@ -287,7 +387,7 @@ class TFBuffer:
         return out
 
     def _is_ancestor(self, maybe_ancestor: str, frame: str) -> bool:
-        return maybe_ancestor in self._chain(frame) if frame in self.frames else maybe_ancestor == frame
+        return maybe_ancestor in self._chain(frame) if frame in self._known_frames() else maybe_ancestor == frame
 
     def _to_ancestor(
         self, chain: list[str], ancestor: str, stamps: NDArray[np.int64], *, target: str, source: str

@@ -220,8 +220,9 @@ class ShapeConfig:
     """Index of the model's nominal-mesh vertex reported as the tip (mapped to the nearest vertex of the
     decimated mesh); None: the vertex farthest from the object-frame origin (the grasp point of the built-in
     tools, whose handle starts at x = 0)."""
-    tol: float = 1e-5
-    """Tolerance of ``deformed_positions`` (normalised units)."""
+    tol: float = 5e-5
+    """Tolerance of the inverse deformation (normalised units: ~7 µm on the built-in tools, far below the
+    depth noise; 1e-5 took 1.8× the Newton steps)."""
     max_iter: int = 30
     """Newton iterations of ``deformed_positions``."""
     marching_cubes_resolution: int = 96

@@ -180,3 +180,28 @@ def test_tf_long_series_in_any_order_and_sign_gives_the_same_lookups() -> None:
             r, t = expected[k]
             assert (got.rotation.inv() * r).magnitude() < 1e-9
             assert np.allclose(got.translation, t, atol=1e-12)
+
+
+def test_tf_single_lookups_agree_with_the_vectorised_path_on_a_mixed_tree() -> None:
+    """The quaternion fast path of ``lookup`` against ``lookup_many`` (scipy rotations): static and dynamic edges,
+    chains up to a common ancestor from both sides, reversed lookups, stamps between samples and clamped within
+    the tolerance."""
+    rng = np.random.default_rng(11)
+    buf = TFBuffer(tolerance_ns=5)
+    buf.add(rec("world", "base", random_transform(rng), static=True))
+    buf.add(rec("world", "camera", random_transform(rng), static=True))
+    buf.add(rec("camera", "optical", random_transform(rng), static=True))
+    for k in range(6):
+        buf.add(rec("base", "flange", random_transform(rng), 100 * k))
+        buf.add(rec("flange", "sensor", random_transform(rng), 100 * k + 30))
+    buf.add(rec("sensor", "tool", random_transform(rng), static=True))
+    stamps = [30, 31, 77, 130, 250, 499, 500, 503]
+    pairs = [("optical", "tool"), ("tool", "optical"), ("base", "sensor"), ("world", "tool"), ("tool", "flange")]
+    for target, source in pairs:
+        rots, trans = buf.lookup_many(target, source, stamps)
+        for i, st in enumerate(stamps):
+            one = buf.lookup(target, source, st)
+            np.testing.assert_allclose(one.translation, trans[i], atol=1e-12)
+            assert (rots[i].inv() * one.rotation).magnitude() < 1e-12
+    with pytest.raises(TFError, match="buffered only"):
+        buf.lookup("world", "tool", 506)
