@@ -8,7 +8,9 @@ same frames,
   (b) the fast solver (robust LM) cold (from the prior mean), no filter;
   (c) LM warm-started from the previous frame's estimate, no filter;
   (d) LM warm-started from the filter's prediction, + the latent Kalman filter;
-  (e) (d) + the offline RTS smoother, shapes recomputed from the smoothed codes.
+  (e) (d) + the offline RTS smoother, shapes recomputed from the smoothed codes;
+  (o) an oracle: c fitted (cold, tight tolerance) to 1500 noise-free points of each frame's whole true surface,
+      with the same force and prior — the CD floor of any estimate of this model's c, smoothed or not.
 
 Per variant: latency of the solve alone and of the whole step (median, p95, ms), frames/s of the solve, CD ×10³
 (the paper's bidirectional Chamfer distance, normalised units, 4000 area-uniform samples on the estimated and
@@ -59,19 +61,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=90, help="frames per object sequence (30 Hz)")
     ap.add_argument("--bcs", type=int, default=3, help="held-out BCs visited per sequence")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="depth noise × a D435-like sensor")
-    ap.add_argument("--points", type=int, default=400, help="observed points per solve")
+    ap.add_argument("--points", type=int, default=None, help="observed points per solve (default: the Estimator's)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--process-noise", type=float, default=None, help="filter q (latent units / sqrt(s))")
     ap.add_argument("--prior", choices=["model", "dataset", "broad"], default="model",
                     help="latent prior of the LM variants: the training codes' statistics recorded in the model file "
                     "(the Estimator's default), the same recomputed from --dataset (latent_prior_from_dataset), or "
                     "N(0, 2²)")
+    ap.add_argument("--prior-inflate", type=float, default=None,
+                    help="with --prior model: prior std = this × the training codes' std (default: SolverConfig's)")
     ap.add_argument("--step-tol", type=float, default=None, help="LM step_tolerance (default: LMConfig's)")
     ap.add_argument("--cost-tol", type=float, default=None, help="LM cost_tolerance (default: LMConfig's)")
     ap.add_argument("--max-iter", type=int, default=None, help="LM max_iterations (default: LMConfig's)")
     ap.add_argument("--warm-max-iter", type=int, default=-1,
                     help="LM iterations of warm-started solves (default: SolverConfig's; 0: no separate cap)")
     ap.add_argument("--skip-adam", action="store_true", help="leave out the (slow) baseline (a)")
+    ap.add_argument("--skip-oracle", action="store_true",
+                    help="leave out the oracle (o): c fitted to the whole noise-free true surface of each frame")
     ap.add_argument("--json", default=None, help="write the figures here as JSON")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -100,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     if not names:
         print("no object of the dataset is in the model", file=sys.stderr)
         return 1
-    base = EstimatorConfig(points=PointsConfig(max_points=args.points))
+    base = EstimatorConfig() if args.points is None else EstimatorConfig(points=PointsConfig(max_points=args.points))
     if args.process_noise is not None:
         base = replace(base, filter=FilterConfig(process_noise=args.process_noise))
 
@@ -110,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                      cost_tolerance=lm.cost_tolerance if args.cost_tol is None else args.cost_tol,
                      max_iterations=lm.max_iterations if args.max_iter is None else args.max_iter)
         solver = SolverConfig(lm=lm)
+        if args.prior_inflate is not None:
+            solver = replace(solver, prior_inflate=args.prior_inflate)
         if args.warm_max_iter >= 0:
             solver = replace(solver, warm_max_iterations=args.warm_max_iter or None)
         if args.prior == "dataset":  # the training codes' distribution (the paper's Adam keeps no prior)
@@ -164,6 +172,19 @@ def main(argv: list[str] | None = None) -> int:
                 t1 = time.perf_counter()
                 outs.append(est.step(f.points_m, f.force_N, f.t_ns))
                 st.append(time.perf_counter() - t1)
+            if vname == "b_lm_cold" and not args.skip_oracle:
+                # (o) the floor of any estimate of c with this model: c fitted, cold and to a tight tolerance, to
+                # 1500 points of the frame's whole true surface without noise (same force, same prior)
+                ocfg = replace(cfg, points=PointsConfig(max_points=1500), solver=replace(
+                    cfg.solver, lm=replace(cfg.solver.lm, max_iterations=40, step_tolerance=0.1,
+                                           cost_tolerance=0.05)))
+                oest = Estimator(model, object=name, config=ocfg)
+                orng = np.random.default_rng(5)
+                runs["o_oracle_full_surface"] = [
+                    oest.step(_sample_surface(f.truth_vertices_m, f.truth_faces, 1500, orng), f.force_N, f.t_ns)
+                    for f in seq
+                ]
+                step_times["o_oracle_full_surface"] = [e.solve_time_s for e in runs["o_oracle_full_surface"]]
             runs[vname] = outs
             step_times[vname] = st
             if vname == "d_lm_filter":
@@ -217,8 +238,11 @@ def main(argv: list[str] | None = None) -> int:
         ratios["cd_c_over_a"] = mean["c_lm_warm"]["cd_x1e3"] / mean["a_adam_paper"]["cd_x1e3"]
     ratios["solve_fps_c"] = mean["c_lm_warm"]["solve_fps"]
     ratios["cd_e_over_c"] = mean["e_lm_filter_rts"]["cd_x1e3"] / mean["c_lm_warm"]["cd_x1e3"]
+    if "o_oracle_full_surface" in mean:  # how far above the model's own floor the warm estimate is
+        ratios["cd_oracle_over_c"] = mean["o_oracle_full_surface"]["cd_x1e3"] / mean["c_lm_warm"]["cd_x1e3"]
     ratios["cd_d_over_c"] = mean["d_lm_filter"]["cd_x1e3"] / mean["c_lm_warm"]["cd_x1e3"]
     print("\ntargets: (c) ≥ 20× faster than (a) at no higher CD; (c) ≥ 90 fps solve; (e) CD ≤ 0.8 × (c)")
+    print("(o) is c fitted to the whole noise-free true surface: no smoother of this model's codes gets below it")
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     load1 = os.getloadavg()

@@ -1,7 +1,8 @@
 """End-to-end replay benchmark: a simulated session replayed with a model, with and without RTS smoothing.
 
 Prints, in one run: end-to-end frames/s and real-time factor, the time split by stage (read, crop, solve, mesh,
-smooth, write), the accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
+smooth, write: the estimator's wait for the writer process; writer_process: that process's own wall time), the
+accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
 mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS, and the machine.
 
     python benchmarks/session.py --frames 300 --object spatula --model default
@@ -53,16 +54,19 @@ def main() -> None:
           f"{args.threads}, load average {os.getloadavg()[0]:.2f}")
     print(f"session: {info.frames} frames of {info.object} ({info.duration_s:.1f} s), simulated in {sim_s:.1f} s, "
           f"{info.log_path}")
-    for smooth in ("none", "rts"):
+    for smooth, write in (("none", True), ("rts", True), ("none", False)):
         rep = replay_log(
             info.log_path,
             ReplayOptions(model=args.model, object_name=args.object, smooth=smooth,  # type: ignore[arg-type]
-                          rrd=out / f"replay_{smooth}.rrd", mcap=out / f"replay_{smooth}.annotated.mcap",
+                          rrd=out / f"replay_{smooth}.rrd" if write else None,
+                          mcap=out / f"replay_{smooth}.annotated.mcap" if write else None,
                           progress=False),
         )  # fmt: skip
         stages = ", ".join(f"{k} {v:.2f} s" for k, v in rep.stage_s.items())
-        print(f"\n--smooth {smooth}: {rep.frames} frames ({rep.frames_flagged} flagged) in {rep.wall_s:.1f} s: "
-              f"{rep.fps:.1f} frames/s, {rep.realtime_factor:.2f}x real time")
+        what = ".rrd + annotated .mcap" if write else "no outputs (estimation only)"
+        print(f"\n--smooth {smooth}, {what}: {rep.frames} frames ({rep.frames_flagged} flagged) in "
+              f"{rep.wall_s:.2f} s: {rep.fps:.1f} frames/s, {rep.realtime_factor:.2f}x real time "
+              f"(evaluation against the truth {rep.evaluation_s:.1f} s, not counted)")
         print(f"  stages: {stages}")
         if rep.accuracy is not None:
             a = rep.accuracy
@@ -71,7 +75,8 @@ def main() -> None:
                   f"{a['tip_deflection_err_m_mean'] * 1e3:.2f} mm (true tip deflection "
                   f"{a['tip_deflection_m_mean'] * 1e3:.1f} mm on average)")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\npeak RSS {peak_mb:.0f} MB (simulation and both replays in one process)")
+    child_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"\npeak RSS {peak_mb:.0f} MB (simulation and the replays in one process), writer process {child_mb:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -98,8 +98,8 @@ class ReplayOptions:
     deflection_scale_m: float | None = None
     """The deflection (m) shown in the outputs' top colour; None: 5 % of the tool's length."""
     concurrent_write: bool = True
-    """Without smoothing, write the outputs in a background thread while the frames are estimated (with
-    ``--smooth rts`` they are written after the smoother)."""
+    """Write the outputs in a second process while the frames are estimated (with ``--smooth rts``, while the
+    smoothed shapes are recomputed); False: in this process, after the estimation."""
     threads: int | None = 1
     """torch threads during the replay (restored after); None: leave torch's setting. The per-frame problems are
     small (a few hundred points): one thread was fastest here (18.7 frames/s against 17.0 with two, and 11.5 with
@@ -610,7 +610,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         deflection_scale = opts.deflection_scale_m or 0.05 * float(np.ptp(nominal_m, axis=0).max())
         writing = opts.rrd is not None or opts.mcap is not None
         writer = None
-        if writing and opts.smooth == "none" and opts.concurrent_write:
+        if writing and opts.concurrent_write:
             from replay.writeout import ConcurrentWriter
 
             writer = ConcurrentWriter(log, selection=selection, options=opts, object_frame=object_frame,
@@ -629,7 +629,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 t_got = time.perf_counter()
                 times.read += t_got - t_read
                 results.append(_process_frame(frame, pre, estimator, flags, times))
-                if writer is not None:
+                if writer is not None and opts.smooth == "none":
                     t_put = time.perf_counter()
                     writer.put(frame_output(results[-1], object_frame=object_frame))
                     times.write += time.perf_counter() - t_put  # only the time the estimator waits for it
@@ -637,19 +637,26 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 t_read = time.perf_counter()
             if not results:
                 raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
+            bar.close()
+            align_stats = dict(stats.as_dict())
+            if opts.smooth == "rts":  # shapes recomputed from the smoothed codes, each handed to the writer at once
+                smoothed = []
+                t0 = time.perf_counter()
+                for r, est in zip(results, estimator.iter_smoothed(), strict=True):
+                    smoothed.append(replace(r, estimate=est))
+                    if writer is not None:
+                        t_put = time.perf_counter()
+                        writer.put(frame_output(smoothed[-1], object_frame=object_frame))
+                        times.write += time.perf_counter() - t_put
+                        t0 += time.perf_counter() - t_put
+                times.smooth += time.perf_counter() - t0
+                results = smoothed
         except BaseException:
             if writer is not None:
                 writer.abort()
             raise
         finally:
             bar.close()
-        align_stats = dict(stats.as_dict())
-
-    if opts.smooth == "rts":
-        t0 = time.perf_counter()
-        smoothed = estimator.smooth()
-        results = [replace(r, estimate=s) for r, s in zip(results, smoothed, strict=True)]
-        times.smooth += time.perf_counter() - t0
 
     outputs: dict[str, str] = {}
     writer_busy: float | None = None

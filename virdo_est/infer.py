@@ -217,8 +217,9 @@ class AdamSolver:
                 loss = loss + 0.5 * (d @ pp @ d) / n
             if not torch.isfinite(loss):
                 break
-            if float(loss) < best_loss:
-                best_loss = float(loss)
+            loss_value = float(loss.detach())
+            if loss_value < best_loss:
+                best_loss = loss_value
                 best_c = c.detach().clone()
             loss.backward()
             opt.step()

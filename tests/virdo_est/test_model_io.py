@@ -182,7 +182,7 @@ def test_code_statistics_are_recorded_saved_and_become_the_estimators_prior(tmp_
     est = Estimator(m2, object="sphere")
     assert est.prior_source == "model"
     assert np.allclose(est._prior_c.mean, codes.mean(0))
-    std = np.maximum(3.0 * codes.std(0), 0.02)
+    std = np.maximum(1.0 * codes.std(0), 0.02)
     assert np.allclose(np.diag(est._prior_c.precision), 1.0 / std**2)
     broad = Estimator(m2, object="box")
     assert broad.prior_source == "broad"
