@@ -226,9 +226,9 @@ class ShapeConfig:
     """Index of the model's nominal-mesh vertex reported as the tip (mapped to the nearest vertex of the
     decimated mesh); None: the vertex farthest from the object-frame origin (the grasp point of the built-in
     tools, whose handle starts at x = 0)."""
-    tol: float = 5e-5
-    """Tolerance of the inverse deformation (normalised units: ~7 µm on the built-in tools, far below the
-    depth noise; 1e-5 took 1.8× the Newton steps)."""
+    tol: float = 2e-4
+    """Tolerance of the inverse deformation (normalised units: 20–40 µm on the built-in tools, far below the
+    depth noise and the estimates' own error; 5e-5 took 1.25× the Newton steps, 1e-5 2.2×)."""
     max_iter: int = 30
     """Newton iterations of ``deformed_positions``."""
     marching_cubes_resolution: int = 96

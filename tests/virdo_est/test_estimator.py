@@ -24,6 +24,7 @@ from virdo_est.estimator import (
     EstimatorConfig,
     EstimatorFrame,
     ForceConfig,
+    ShapeConfig,
     SolverConfig,
 )
 from virdo_est.filter import FilterConfig, FilterStatus
@@ -234,7 +235,7 @@ def test_readme_example_runs(
 
 
 def test_shape_matches_the_models_deformed_positions_from_any_start(model: VirdoModel) -> None:
-    est = Estimator(model, object="ball")
+    est = Estimator(model, object="ball", config=EstimatorConfig(shape=ShapeConfig(tol=1e-5)))  # tight: see below
     rng = np.random.default_rng(4)
     c = rng.normal(0, 0.1, K)
     with torch.no_grad():
