@@ -213,15 +213,16 @@ class ForceConfig:
 class ShapeConfig:
     """How the per-frame mesh and deflections are computed."""
 
-    max_vertices: int | None = None
-    """Decimate the model's nominal mesh (open3d quadric decimation) to about this many vertices for the
-    per-frame shape; None keeps it whole. The cost of a frame's shape and of writing it is linear in the
-    vertex count, but quadric decimation spends few vertices on flat regions, and a flat blade then bends
-    across long triangles: at 1200 vertices the nominal meshes were within sampling noise of the full ones,
-    yet the deformed ruler's CD ×10³ on ``benchmarks/estimator.py`` doubled (0.16 → 0.33; spoon 0.19 → 0.29).
-    (Solving at 800 evenly spread vertices and interpolating the displacement to the rest by moving least
-    squares was tried too: 40 µm rms but up to 0.35 mm off at the edges, for 0.7 ms a frame.) For a
-    display-only mesh, set it."""
+    max_vertices: int | None = 600
+    """Decimate the model's nominal mesh (open3d quadric decimation) to about this many vertices, then split
+    every edge longer than ``max_edge_m`` (trimesh), for the per-frame shape; None keeps the model's mesh. The
+    cost of a frame's shape and of writing it is linear in the vertex count. Quadric decimation alone spends few
+    vertices on flat regions, and a flat blade then bends across long triangles (at 1200 vertices the ruler's CD
+    ×10³ on ``benchmarks/estimator.py`` doubled, 0.16 → 0.33); with the long edges split again the deformed
+    meshes of the built-in tools are within the sampling noise of the full ones (Chamfer ×10³ 0.011–0.045 against
+    0.011–0.044 between two samplings of one mesh) at 650–2400 vertices instead of 2000–4800."""
+    max_edge_m: float = 0.03
+    """See ``max_vertices`` (metres, object frame)."""
     tip_vertex: int | None = None
     """Index of the model's nominal-mesh vertex reported as the tip (mapped to the nearest vertex of the
     decimated mesh); None: the vertex farthest from the object-frame origin (the grasp point of the built-in
@@ -237,6 +238,8 @@ class ShapeConfig:
     def __post_init__(self) -> None:
         if not self.tol > 0 or self.max_iter < 1 or self.marching_cubes_resolution < 8:
             raise ConfigError(f"shape config: tol > 0, max_iter >= 1, marching_cubes_resolution >= 8: {self}")
+        if not self.max_edge_m > 0:
+            raise ConfigError(f"shape config: max_edge_m must be > 0, got {self.max_edge_m}")
         if self.max_vertices is not None and self.max_vertices < 4:
             raise ConfigError(f"shape config: max_vertices must be >= 4 or None, got {self.max_vertices}")
 
@@ -380,7 +383,8 @@ class Estimator:
             self.theta_o: HypoParams = model.object_params([self.obj_idx]).detach()
         full = np.asarray(self.info.mesh_vertices, dtype=np.float32)
         self.nominal, self.faces = _display_mesh(
-            full, np.asarray(self.info.mesh_faces, dtype=np.int32), self.config.shape.max_vertices
+            full, np.asarray(self.info.mesh_faces, dtype=np.int32), self.config.shape.max_vertices,
+            max_edge=self.config.shape.max_edge_m / self.info.scale_m,
         )
         self.nominal_m = self.info.to_metres(self.nominal)
         tip = self.config.shape.tip_vertex
@@ -847,24 +851,29 @@ class Estimator:
 
 
 def _display_mesh(
-    vertices: np.ndarray, faces: np.ndarray, max_vertices: int | None
+    vertices: np.ndarray, faces: np.ndarray, max_vertices: int | None, *, max_edge: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The nominal mesh (V, 3) float32 / (F, 3) int32, decimated by open3d's quadric decimation to about
-    ``max_vertices`` vertices where it has more (a closed mesh has ~2 faces per vertex)."""
+    """The nominal mesh (V, 3) float32 / (F, 3) int32 for the per-frame shape: decimated by open3d's quadric
+    decimation to about ``max_vertices`` vertices where it has more (a closed mesh has ~2 faces per vertex), then
+    every edge longer than ``max_edge`` (normalised units) split by trimesh, so that it can bend everywhere."""
     if max_vertices is None or len(vertices) <= max_vertices or len(faces) == 0:
         return vertices, faces
     import open3d as o3d
+    import trimesh
 
     mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(vertices.astype(np.float64)), o3d.utility.Vector3iVector(faces)
     )
     small = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * int(max_vertices))
     small.remove_unreferenced_vertices()
-    v = np.asarray(small.vertices, dtype=np.float32)
-    f = np.asarray(small.triangles, dtype=np.int32)
+    v = np.asarray(small.vertices, dtype=np.float64)
+    f = np.asarray(small.triangles, dtype=np.int64)
     if len(v) < 4 or len(f) == 0:  # a degenerate result: keep the model's mesh
         return vertices, faces
-    return v, f
+    v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=float(max_edge))
+    if len(v) >= len(vertices):  # no smaller than the model's own: keep that
+        return vertices, faces
+    return np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32)
 
 
 def latent_prior_from_dataset(

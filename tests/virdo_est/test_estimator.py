@@ -363,3 +363,32 @@ def test_a_failed_warm_solve_is_retried_cold_and_the_schedule_solves_cold(
     got = np.stack([e.latent for e in out])
     assert np.all(np.isfinite(got))
     assert np.abs(got - truth).max() < 0.2
+
+
+def test_the_reduced_mesh_bends_like_the_full_one() -> None:
+    """The per-frame mesh (quadric decimation, long edges split again) of the shipped model's flattest tool, bent
+    hard: within the sampling noise of the model's full mesh bent the same way, watertight, and smaller. (Quadric
+    decimation alone fails this: a flat blade then bends across long triangles.)"""
+    from virdo_est.metrics import chamfer_distance
+    from virdo_est.model import load_model
+
+    shipped = load_model()
+    full = Estimator(shipped, object="ruler", config=EstimatorConfig(shape=ShapeConfig(max_vertices=None)))
+    small = Estimator(shipped, object="ruler")
+    assert len(small.nominal) < 0.9 * len(full.nominal)
+    assert trimesh.Trimesh(small.nominal, small.faces, process=False).is_watertight
+    rng = np.random.default_rng(0)
+
+    def samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        return np.asarray(trimesh.Trimesh(vertices, faces, process=False).sample(20000, seed=rng), dtype=np.float64)
+
+    c = small._prior_c.mean + 0.1
+    u = np.array([0.0, -8.0, 3.0])
+    v_full, d_full, ok1 = full.shape_from_latent(c, u)
+    v_small, d_small, ok2 = small.shape_from_latent(c, u)
+    assert ok1
+    assert ok2
+    assert np.linalg.norm(d_full, axis=1).max() > 0.01  # bent by more than a centimetre
+    a, b = samples(v_full, full.faces), samples(v_small, small.faces)
+    floor = chamfer_distance(a, samples(v_full, full.faces))
+    assert chamfer_distance(a, b) < 1.5 * floor
