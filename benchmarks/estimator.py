@@ -60,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--objects", default="all", help="comma-separated object names, or 'all'")
     ap.add_argument("--frames", type=int, default=90, help="frames per object sequence (30 Hz)")
     ap.add_argument("--bcs", type=int, default=3, help="held-out BCs visited per sequence")
+    ap.add_argument("--split", choices=["test", "train"], default="test",
+                    help="BCs of the sequences: the held-out ones (the figures), or training ones (to tune settings "
+                    "without looking at the held-out BCs)")
     ap.add_argument("--noise-scale", type=float, default=1.0, help="depth noise × a D435-like sensor")
     ap.add_argument("--points", type=int, default=None, help="observed points per solve (default: the Estimator's)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -140,9 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     per_obj: dict[str, Any] = {}
     agg: dict[str, dict[str, list[float]]] = {}
     for name in names:
-        bcs = [b.bc for b in ds.split("test", object=name)][: args.bcs]
+        bcs = [b.bc for b in ds.split(args.split, object=name)][: args.bcs]
         t0 = time.perf_counter()
-        seq = dataset_sequence(ds, name, bcs=bcs, n_frames=args.frames,
+        seq = dataset_sequence(ds, name, bcs=bcs, split=args.split, n_frames=args.frames,
                                view=ViewConfig(noise_scale=args.noise_scale), rng=rng)
         t_seq = time.perf_counter() - t0
         info = model.objects[model.object_index(name)]

@@ -144,9 +144,9 @@ class SolverConfig:
     None: ``prior_inflate`` × the training codes' std (at least ``prior_floor``) from the model file, or 2.0
     for a model file without it."""
     prior_inflate: float = 1.0
-    """See ``prior_std``. On ``benchmarks/estimator.py`` (held-out BCs of ruler, spoon, paddle) the warm
-    estimate's CD ×10³ was 0.192 at 1, 0.201 at 1.5, 0.215 at 3, 0.246 at 6: the training codes' own spread is
-    the right width."""
+    """See ``prior_std``. Chosen on training BCs (``benchmarks/estimator.py --split train``, six tools: warm CD
+    ×10³ 0.380 at 0.5, 0.373 at 0.7, 0.357 at 1); on held-out BCs of three tools 1.5, 3 and 6 were worse (0.201,
+    0.215, 0.246 against 0.192 at 1): the training codes' own spread is the right width."""
     prior_floor: float = 0.02
     """See ``prior_std``."""
     free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
