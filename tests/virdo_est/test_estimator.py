@@ -385,7 +385,7 @@ def test_the_reduced_mesh_bends_like_the_full_one() -> None:
     c = small._prior_c.mean + 0.1
     u = np.array([0.0, -8.0, 3.0])
     v_full, d_full, ok1 = full.shape_from_latent(c, u)
-    v_small, d_small, ok2 = small.shape_from_latent(c, u)
+    v_small, _, ok2 = small.shape_from_latent(c, u)
     assert ok1
     assert ok2
     assert np.linalg.norm(d_full, axis=1).max() > 0.01  # bent by more than a centimetre
