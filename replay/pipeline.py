@@ -38,6 +38,7 @@ from calibration import (
     CropSection,
     FTCalibration,
     StaticSegmentConfig,
+    find_static_segments,
     tare,
 )
 from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
@@ -237,6 +238,29 @@ def default_exclusions(object_name: str, *, frame: str, margin_m: float = 0.01) 
     lo = np.asarray(recipe.fixture.lo, dtype=np.float64) - np.array([margin_m + 0.05, 0.0, 0.0])
     hi = np.asarray(recipe.fixture.hi, dtype=np.float64) + np.array([margin_m, 0.0, 0.0])
     return (CropBox.from_bounds(lo, hi, frame=frame),)
+
+
+TARE_READ_NS = (3_000_000_000, 30_000_000_000)
+"""``--tare auto`` reads the wrench stream's first 3 s, and its first 30 s only when those hold no settled
+static stretch (reading a wrench topic decompresses the log's chunks, depth images and all)."""
+
+
+def auto_tare(source: Any, topic: str) -> FTCalibration:
+    """The bias of the first static stretch of ``topic`` within the log's first 30 s (``--tare auto``).
+
+    The same answer as reading all 30 s, sooner: a static stretch that the default detector finds, and that
+    ends more than a window before the end of a shorter read, is found the same way in the longer one (the
+    detector is local) and comes first there too; otherwise the read grows."""
+    first = TARE_SEGMENTS[0]
+    for limit in TARE_READ_NS:
+        stamps, forces, torques, frame = _wrench_samples(source, topic, limit)
+        if limit != TARE_READ_NS[-1]:
+            segs = find_static_segments(stamps, forces, torques, config=first)
+            if segs and segs[0].stop_ns + first.window_ns + 100_000_000 < int(stamps[-1]):
+                return tare(stamps, forces, torques, frame=frame, config=first)
+            continue
+        return _tare(stamps, forces, torques, frame=frame)
+    raise AssertionError("unreachable")
 
 
 def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.int64], F64, F64, str]:
@@ -591,9 +615,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         ft = calib.ft if calib is not None else None
         tare_note = "calibration file [ft]" if ft is not None else "none (raw wrench)"
         if ft is None and opts.tare == "auto" and selection.wrench is not None:
-            stamps, forces, torques, wframe = _wrench_samples(source, selection.wrench, 30_000_000_000)
             try:
-                ft = _tare(stamps, forces, torques, frame=wframe)
+                ft = auto_tare(source, selection.wrench)
             except CalibrationError as exc:
                 raise ReplayError(
                     f"{log}: --tare auto found no unloaded static stretch in {selection.wrench} ({exc}); "
