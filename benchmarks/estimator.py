@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
                     "N(0, 2²)")
     ap.add_argument("--prior-inflate", type=float, default=None,
                     help="with --prior model: prior std = this × the training codes' std (default: SolverConfig's)")
+    ap.add_argument("--reanchor-every", type=int, default=None,
+                    help="cold re-solve every N warm frames (default: SolverConfig's; 0: never on a schedule)")
     ap.add_argument("--step-tol", type=float, default=None, help="LM step_tolerance (default: LMConfig's)")
     ap.add_argument("--cost-tol", type=float, default=None, help="LM cost_tolerance (default: LMConfig's)")
     ap.add_argument("--max-iter", type=int, default=None, help="LM max_iterations (default: LMConfig's)")
@@ -119,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
                      cost_tolerance=lm.cost_tolerance if args.cost_tol is None else args.cost_tol,
                      max_iterations=lm.max_iterations if args.max_iter is None else args.max_iter)
         solver = SolverConfig(lm=lm)
+        if args.reanchor_every is not None:
+            solver = replace(solver, reanchor_every=args.reanchor_every or None)
         if args.prior_inflate is not None:
             solver = replace(solver, prior_inflate=args.prior_inflate)
         if args.warm_max_iter >= 0:
