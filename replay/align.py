@@ -20,6 +20,7 @@ latency window: a few frames and the F/T samples that span them.
 from __future__ import annotations
 
 import bisect
+import itertools
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -242,3 +243,12 @@ def frames(
         start_ns=start_ns,
         stop_ns=stop_ns,
     )
+
+
+def first_frames(
+    source: LogSource, selection: TopicSelection, *, time_source: TimeSource = "header", max_frames: int | None = None
+) -> tuple[Iterator[Frame], AlignStats]:
+    """:func:`frames`, stopped after ``max_frames`` (None: all), and the aligner's live counters."""
+    aligner = frames(source, selection, time_source=time_source)
+    out: Iterator[Frame] = aligner if max_frames is None else itertools.islice(aligner, max_frames)
+    return out, aligner.stats

@@ -17,13 +17,10 @@ fixture reaction ``u = -R_object_sensor @ f_contact``.
 
 from __future__ import annotations
 
-import io
-import itertools
 import json
 import math
 import os
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -42,10 +39,11 @@ from calibration import (
     tare,
 )
 from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
+from replay.align import first_frames
 from replay.errors import ReplayError
 from replay.records import Frame
 from replay.topics import TopicOverrides
-from virdo_est.model.io import atomic_write
+from virdo_est.files import atomic_write, atomic_write_figure
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -252,15 +250,13 @@ def auto_tare(source: Any, topic: str) -> FTCalibration:
     ends more than a window before the end of a shorter read, is found the same way in the longer one (the
     detector is local) and comes first there too; otherwise the read grows."""
     first = TARE_SEGMENTS[0]
-    for limit in TARE_READ_NS:
-        stamps, forces, torques, frame = _wrench_samples(source, topic, limit)
-        if limit != TARE_READ_NS[-1]:
-            segs = find_static_segments(stamps, forces, torques, config=first)
-            if segs and segs[0].stop_ns + first.window_ns + 100_000_000 < int(stamps[-1]):
-                return tare(stamps, forces, torques, frame=frame, config=first)
-            continue
-        return _tare(stamps, forces, torques, frame=frame)
-    raise AssertionError("unreachable")
+    short, full = TARE_READ_NS
+    stamps, forces, torques, frame = _wrench_samples(source, topic, short)
+    segs = find_static_segments(stamps, forces, torques, config=first)
+    if segs and segs[0].stop_ns + first.window_ns + 100_000_000 < int(stamps[-1]):
+        return tare(stamps, forces, torques, frame=frame, config=first)
+    stamps, forces, torques, frame = _wrench_samples(source, topic, full)
+    return _tare(stamps, forces, torques, frame=frame)
 
 
 def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.int64], F64, F64, str]:
@@ -389,15 +385,6 @@ def _world_poses(pre: SessionPreprocessor, frame: Frame) -> tuple[F64 | None, F6
     return out[0], out[1]
 
 
-def aligned_frames(source: Any, selection: Any, options: ReplayOptions) -> tuple[Iterator[Frame], Any]:
-    """The aligned frames of ``source`` (at most ``options.max_frames``) and the aligner's live counters."""
-    from replay import align
-
-    aligner = align.frames(source, selection, time_source=options.time_source)
-    frames = aligner if options.max_frames is None else itertools.islice(aligner, options.max_frames)
-    return frames, aligner.stats
-
-
 # ---------------------------------------------------------------------------------------------------------
 # accuracy against a ground-truth sidecar
 # ---------------------------------------------------------------------------------------------------------
@@ -516,12 +503,7 @@ def write_png_report(results: list[FrameResult], path: Path, *, truth_path: Path
     axes[2].set_xlabel("time since first frame (s)")
     axes[2].legend(loc="upper right", ncol=min(4, latent.shape[1]))
     fig.tight_layout()
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format="png", dpi=100)
-    finally:
-        plt.close(fig)
-    atomic_write(path, buf.getvalue())
+    atomic_write_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -643,7 +625,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
         try:
             t_read = time.perf_counter()
-            frames_iter, stats = aligned_frames(source, selection, opts)
+            frames_iter, stats = first_frames(source, selection, time_source=opts.time_source,
+                                              max_frames=opts.max_frames)
             while True:
                 try:
                     frame = next(frames_iter)
@@ -660,7 +643,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 t_read = time.perf_counter()
             if not results:
                 raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
-            bar.close()
+            bar.close()  # before the smoother; the finally below closes it on errors (closing twice is harmless)
             align_stats = dict(stats.as_dict())
             if opts.smooth == "rts":  # shapes recomputed from the smoothed codes, each handed to the writer at once
                 smoothed = []

@@ -106,6 +106,7 @@ seed, mesh_size_m, E_Pa, nu    ()               settings
 # ruff: noqa: N815  (unit suffixes: force_N, torque_Nm, as in docs/interfaces.md)
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import tempfile
@@ -120,6 +121,7 @@ import numpy.typing as npt
 
 from replay.errors import ReplayError
 from virdo_est.errors import ConfigError
+from virdo_est.files import atomic_write
 from virdo_est.render import (
     CameraIntrinsics,
     DepthNoiseConfig,
@@ -1048,17 +1050,9 @@ def _replace(src: Path, dst: Path) -> None:
 
 
 def _save_npz_atomic(path: Path, arrays: dict[str, Any]) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write(path, buf.getvalue())
 
 
 def _log_path(out: Path, fmt: str) -> Path:

@@ -1,9 +1,10 @@
 """The pipeline's writing pass: estimates → annotated log and Rerun recording.
 
-The estimates are computed (and optionally RTS-smoothed) first; this pass then streams the log once more: the
-annotated MCAP copies every input message through while the estimates are added at their frames' log times,
-and the Rerun recording gets each frame's depth image (re-read here, so no image is held in memory between the
-passes), the cropped cloud, the deformed mesh and the plots. Both sinks write atomically.
+This pass streams the log once more, while the estimator still works on later frames (:class:`ConcurrentWriter`,
+a second process) or after it (``write_outputs`` in process): the annotated MCAP copies every input message
+through while the estimates are added at their frames' log times, and the Rerun recording gets each frame's depth
+image (re-read here, so no image is held in memory between the passes), the cropped cloud, the deformed mesh and
+the plots. Both sinks write atomically.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import contextlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -69,23 +70,13 @@ class WriteOptions:
 
     rrd: Path | None
     mcap: Path | None
-    time_source: str = "header"
+    time_source: Literal["header", "log"] = "header"
     max_frames: int | None = None
 
     @classmethod
     def of(cls, options: Any) -> WriteOptions:
         """From a ``ReplayOptions``."""
         return cls(options.rrd, options.mcap, options.time_source, options.max_frames)
-
-
-def _aligned_frames(source: Any, selection: Any, options: Any) -> Iterator[Any]:
-    """As ``replay.pipeline.aligned_frames`` (not imported here: the writer process needs no torch)."""
-    import itertools
-
-    from replay import align
-
-    frames = align.frames(source, selection, time_source=options.time_source)
-    return frames if options.max_frames is None else itertools.islice(frames, options.max_frames)
 
 
 def write_outputs(
@@ -103,6 +94,7 @@ def write_outputs(
     each one as the estimator finishes it (the pipeline's concurrent writer); frames of the log without one are
     left out of the outputs. ``deflection_scale_m``: the deflection that gets the top colour (None: per frame).
     """
+    from replay.align import first_frames
     from replay.sinks import McapAnnotator, RerunSink
     from replay.sources import open_log
 
@@ -128,7 +120,8 @@ def write_outputs(
             pending = iter(results)
             res = next(pending, None)
             with open_log(log) as source:
-                frames = _aligned_frames(source, selection, options)
+                frames, _stats = first_frames(source, selection, time_source=options.time_source,
+                                              max_frames=options.max_frames)
                 for frame in frames:
                     if res is None:
                         break

@@ -30,7 +30,6 @@ per ``t``) and a JSON summary with the deflection of each code.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -43,6 +42,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 
 from virdo_est.errors import ConfigError, DatasetError
+from virdo_est.files import atomic_write, atomic_write_figure
 from virdo_est.meshing import (
     GridConfig,
     SurfaceMesh,
@@ -53,7 +53,6 @@ from virdo_est.meshing import (
     write_ply,
 )
 from virdo_est.metrics import ShapeMetrics, correspondence_error, mean_metrics, shape_metrics
-from virdo_est.model.io import atomic_write
 
 if TYPE_CHECKING:
     import torch
@@ -794,9 +793,4 @@ def _render_strip(meshes: Sequence[SurfaceMesh], ts: Sequence[float], path: Path
                 ax.set_ylabel("side (x–z)" if view == "side" else "top (x–y)", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, format="png", dpi=100)
-    finally:
-        plt.close(fig)
-    return atomic_write(path, buf.getvalue())
+    return atomic_write_figure(fig, path, dpi=100)

@@ -548,13 +548,11 @@ class VirdoLatentProblem(LatentProblem):
                 A_list.append(W1[:, :m] @ Wv)
                 b_list.append(W1[:, :m] @ z0 + W1[:, m:] @ alpha + first.bias.double())
                 lasts.append((last.weight.detach(), last.bias.detach()))
-        self._A = [a.float() for a in A_list]  # per target tensor (hidden, d)
-        self._b = [b.float() for b in b_list]  # (hidden,)
         self._lasts = lasts
-        # the same stacked over the target tensors: one pre-activation product per linearisation
-        self._A_all = torch.cat(self._A, dim=0)  # (Σ hidden, d)
-        self._b_all = torch.cat(self._b, dim=0)
-        bounds = np.cumsum([0] + [a.shape[0] for a in self._A])
+        # stacked over the target tensors (one pre-activation product per evaluation); rows lo:hi of target j
+        self._A_all = torch.cat(A_list, dim=0).float()  # (Σ hidden, d)
+        self._b_all = torch.cat(b_list, dim=0).float()  # (Σ hidden,)
+        bounds = np.cumsum([0] + [a.shape[0] for a in A_list])
         self._spans = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
         self._shapes = model.deform_hyper.shapes
         self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -569,9 +567,8 @@ class VirdoLatentProblem(LatentProblem):
 
     # -- θ_d(v) and its tangents
     def _theta(self, v: Tensor) -> HypoParams:
-        outs = []
-        for A, b, (W, bl) in zip(self._A, self._b, self._lasts, strict=True):
-            outs.append(torch.relu(A @ v + b) @ W.t() + bl)
+        hidden = torch.relu(torch.addmv(self._b_all, self._A_all, v))
+        outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self._spans, self._lasts, strict=True)]
         return HypoParams(*self._pack(outs))
 
     def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:

@@ -38,9 +38,10 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from virdo_est.errors import ConfigError, DatasetError, ModelFileError
+from virdo_est.files import atomic_write, atomic_write_figure
 from virdo_est.model.config import ModelConfig, _build
 from virdo_est.model.hyper import HypoParams
-from virdo_est.model.io import atomic_write, save_model
+from virdo_est.model.io import save_model
 from virdo_est.model.losses import (
     LossWeights,
     chamfer_distance,
@@ -846,10 +847,7 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
         ax.set_xlabel("epoch")
         axv.set_xlabel("epoch")
     fig.tight_layout()
-    png_buf = io.BytesIO()
-    fig.savefig(png_buf, format="png", dpi=90)
-    plt.close(fig)
-    atomic_write(png_path, png_buf.getvalue())
+    atomic_write_figure(fig, png_path, dpi=90)
 
 
 def output_paths(model_path: str | os.PathLike[str]) -> dict[str, Path]:

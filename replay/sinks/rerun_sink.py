@@ -32,6 +32,7 @@ import rerun as rr
 
 from replay.errors import ReplayError
 from replay.sinks import FrameOutput, deflection_colors
+from virdo_est.files import default_file_mode
 
 MAX_ARROWS = 2000
 
@@ -96,9 +97,7 @@ class RerunSink:
             self._rec.flush()
             self._rec.disconnect()
             if exc_type is None:
-                umask = os.umask(0)  # mkstemp made it 0600: give the recording the usual mode
-                os.umask(umask)
-                os.chmod(self._tmp, 0o666 & ~umask)
+                os.chmod(self._tmp, default_file_mode())  # mkstemp made it 0600
                 os.replace(self._tmp, self.path)
         finally:
             with contextlib.suppress(OSError):

@@ -289,3 +289,17 @@ def test_outputs_are_checked_before_any_work(sessions: dict[str, SessionInfo], t
         replay_log(log, ReplayOptions(model=MODEL, rrd=tmp_path / "no" / "x.rrd", progress=False))
     with pytest.raises(ReplayError, match="would overwrite the input log"):
         replay_log(log, ReplayOptions(model=MODEL, mcap=log, progress=False))
+
+
+def test_a_writer_process_that_dies_at_once_is_one_error(sessions: dict[str, SessionInfo], tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """The writer's interpreter exits without reading a byte (here: ``false`` in its place): the replay ends
+    with one ReplayError giving the exit code, instead of hanging or leaving files."""
+    import shutil
+    import sys
+
+    monkeypatch.setattr(sys, "executable", shutil.which("false") or "/bin/false")
+    with pytest.raises(ReplayError, match=r"writer process stopped without an answer \(exit code 1\)"):
+        replay_log(sessions["mcap"].log_path, ReplayOptions(model=MODEL, rrd=tmp_path / "x.rrd", progress=False,
+                                                            max_frames=4))
+    assert list(tmp_path.iterdir()) == []

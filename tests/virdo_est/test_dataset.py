@@ -219,3 +219,29 @@ def test_cli_make_and_show(tmp_path: Path) -> None:
     assert "does not exist" in res.output
     assert not any(p.name.endswith(".tmp") for p in out.rglob("*"))
     assert os.path.isfile(out / "manifest.json")
+
+
+def test_a_gmsh_session_leaves_broken_pipes_an_exception() -> None:
+    """gmsh.initialize resets SIGPIPE (and the faulthandler signals) to their OS defaults; after a gmsh session
+    a write to a closed pipe must still raise BrokenPipeError, not kill the process (the replay's writer pipe in
+    a process that simulated first). Run in a fresh interpreter: the disposition is process-wide."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os\n"
+        "from virdo_est.dataset.mesh import gmsh_session\n"
+        "with gmsh_session():\n"
+        "    pass\n"
+        "r, w = os.pipe()\n"
+        "os.close(r)\n"
+        "try:\n"
+        "    os.write(w, b'x')\n"
+        "except BrokenPipeError:\n"
+        "    print('raised')\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120,
+                          check=False)
+    assert proc.returncode == 0, f"killed by signal {-proc.returncode}" if proc.returncode < 0 else proc.stderr
+    assert proc.stdout.strip() == "raised"

@@ -67,10 +67,14 @@ class TetMesh:
 @contextlib.contextmanager
 def gmsh_session() -> Iterator[object]:
     """Initialise gmsh quietly (no signal handler, no terminal output), yield the module, finalise."""
+    import faulthandler
+
     import gmsh
 
     with _GMSH_LOCK:
+        fault = faulthandler.is_enabled()
         gmsh.initialize(interruptible=False)
+        _restore_signals(fault)
         try:
             gmsh.option.setNumber("General.Terminal", 0)
             gmsh.option.setNumber("General.Verbosity", 1)
@@ -78,6 +82,32 @@ def gmsh_session() -> Iterator[object]:
             yield gmsh
         finally:
             gmsh.finalize()
+
+
+def _restore_signals(faulthandler_was_enabled: bool) -> None:
+    """Undo what ``gmsh.initialize`` does to the process's signals (measured with strace: it sets SIGPIPE,
+    SIGSEGV, SIGFPE, SIGILL, SIGBUS and SIGHUP to their defaults at the OS level, behind Python's back). With
+    SIGPIPE at its default a write to a closed pipe kills the whole process instead of raising BrokenPipeError —
+    the replay's writer pipe, after a simulation in the same process. Python's own handlers are re-installed
+    (main thread only: elsewhere Python cannot set them) and faulthandler re-enabled if it was."""
+    import faulthandler
+    import signal
+    import sys
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGPIPE, signal.SIGINT, signal.SIGHUP):
+            handler = signal.getsignal(sig)
+            if handler is not None:
+                signal.signal(sig, handler)
+    if faulthandler_was_enabled:  # best effort: a crash reporter, on the real stderr if sys.stderr has no fd
+        for file in (sys.stderr, sys.__stderr__):
+            if file is None:
+                continue
+            try:
+                faulthandler.enable(file=file)
+                break
+            except (AttributeError, ValueError, OSError, RuntimeError):  # no fileno (captured output)
+                continue
 
 
 def _apply_options(gmsh: object, size_m: float, config: MeshConfig) -> None:

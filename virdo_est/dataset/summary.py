@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from virdo_est.dataset.store import Dataset
+from virdo_est.files import atomic_write_figure
 
 
 def bc_summary(ds: Dataset) -> list[dict[str, Any]]:
@@ -92,14 +92,4 @@ def render_png(ds: Dataset, path: str | os.PathLike[str], *, max_bcs: int = 6) -
             if col == 1:
                 ax.legend(fontsize=6, markerscale=10, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".png", dir=out.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, out)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return out
+    return atomic_write_figure(fig, out, dpi=110)

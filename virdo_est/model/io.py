@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from virdo_est.errors import ConfigError, ModelFileError
+from virdo_est.files import atomic_write
 from virdo_est.model.config import ModelConfig
 from virdo_est.model.virdo import ObjectInfo, VirdoModel
 
@@ -88,26 +88,6 @@ def save_model(
     }
     blob = st_save(tensors, metadata=meta)
     atomic_write(path, blob)
-    return path
-
-
-def atomic_write(path: str | os.PathLike[str], blob: bytes | str) -> Path:
-    """Write ``blob`` (str as UTF-8) to ``path`` atomically: a temp file in the same folder, fsync, then
-    ``os.replace``; the file gets the usual mode (0o666 minus the umask). Returns the path."""
-    path = Path(path)
-    data = blob.encode("utf-8") if isinstance(blob, str) else blob
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -280,10 +260,3 @@ def _json(path: Path, meta: dict[str, str], key: str) -> Any:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
-
-
-def _umask() -> int:
-    """The process umask (read by setting and restoring it), so atomically written files get normal modes."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
