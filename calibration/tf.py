@@ -168,8 +168,8 @@ class _Edge:
 
 def _q_mul(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """Hamilton product a ⊗ b of xyzw quaternions (the rotation b, then a)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
+    ax, ay, az, aw = a.tolist()  # Python floats: these run ~7 times per frame, where numpy's per-call cost dominates
+    bx, by, bz, bw = b.tolist()
     return np.array([
         aw * bx + ax * bw + ay * bz - az * by,
         aw * by - ax * bz + ay * bw + az * bx,
@@ -183,10 +183,15 @@ def _q_conj(q: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _q_rotate(q: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
-    """v (3,) rotated by the unit xyzw quaternion q."""
-    u = q[:3]
-    t = 2.0 * np.cross(u, v)
-    return np.asarray(v + q[3] * t + np.cross(u, t), dtype=np.float64)
+    """v (3,) rotated by the unit xyzw quaternion q: v + 2w (u × v) + 2 u × (u × v), u = q's vector part."""
+    ux, uy, uz, w = q.tolist()
+    vx, vy, vz = v.tolist()
+    tx, ty, tz = 2.0 * (uy * vz - uz * vy), 2.0 * (uz * vx - ux * vz), 2.0 * (ux * vy - uy * vx)
+    return np.array([
+        vx + w * tx + (uy * tz - uz * ty),
+        vy + w * ty + (uz * tx - ux * tz),
+        vz + w * tz + (ux * ty - uy * tx),
+    ])
 
 
 def _q_slerp(q0: NDArray[np.float64], q1: NDArray[np.float64], a: float) -> NDArray[np.float64]:

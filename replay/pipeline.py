@@ -618,9 +618,11 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         if writing and opts.concurrent_write:
             from replay.writeout import ConcurrentWriter
 
+            # streamed outputs carry their depth image (the writer need not read the depth stream again); the
+            # smoothed ones come after the loop, when the images are gone: the writer re-reads them
             writer = ConcurrentWriter(log, selection=selection, options=opts, object_frame=object_frame,
-                                      deflection_scale_m=deflection_scale)
-        from replay.writeout import frame_output
+                                      deflection_scale_m=deflection_scale, depth_attached=opts.smooth == "none")
+        from replay.writeout import camera_matrix, frame_output, with_depth
         flags: dict[str, int] = {}
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
         try:
@@ -637,7 +639,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 results.append(_process_frame(frame, pre, estimator, flags, times))
                 if writer is not None and opts.smooth == "none":
                     t_put = time.perf_counter()
-                    writer.put(frame_output(results[-1], object_frame=object_frame))
+                    writer.put(with_depth(frame_output(results[-1], object_frame=object_frame), frame.depth,
+                                          camera_matrix(frame)))
                     times.write += time.perf_counter() - t_put  # only the time the estimator waits for it
                 bar.update(1)
                 t_read = time.perf_counter()

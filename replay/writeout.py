@@ -3,8 +3,10 @@
 This pass streams the log once more, while the estimator still works on later frames (:class:`ConcurrentWriter`,
 a second process) or after it (``write_outputs`` in process): the annotated MCAP copies every input message
 through while the estimates are added at their frames' log times, and the Rerun recording gets each frame's depth
-image (re-read here, so no image is held in memory between the passes), the cropped cloud, the deformed mesh and
-the plots. Both sinks write atomically.
+image, the cropped cloud, the deformed mesh and the plots. The depth images come with the frames' outputs when the
+estimator streams them to the writer (``WriteOptions.depth_attached``: the image the estimator decoded anyway, sent
+through the pipe); otherwise (all outputs at once, or smoothed ones) the log's depth stream is re-read here, so no
+image is held in memory between the passes. Both sinks write atomically.
 """
 
 from __future__ import annotations
@@ -54,6 +56,11 @@ def frame_output(result: FrameResult, *, object_frame: str) -> FrameOutput:
     )
 
 
+def camera_matrix(frame: Any) -> np.ndarray | None:
+    """A :class:`~replay.records.Frame`'s intrinsics K (3, 3), None without a CameraInfo."""
+    return None if frame.camera_info is None else np.asarray(frame.camera_info.K, dtype=np.float64).reshape(3, 3)
+
+
 def with_depth(out: FrameOutput, depth: Any, K: Any) -> FrameOutput:
     """``out`` with its frame's depth image (a :class:`~replay.records.DepthImage`) and intrinsics (3, 3) for
     Rerun: a 16UC1 image as recorded, any other as float32 metres."""
@@ -72,11 +79,14 @@ class WriteOptions:
     mcap: Path | None
     time_source: Literal["header", "log"] = "header"
     max_frames: int | None = None
+    depth_attached: bool = False
+    """Every output carries its depth image (:func:`with_depth`): the Rerun sink takes it from there instead of
+    re-reading the log."""
 
     @classmethod
-    def of(cls, options: Any) -> WriteOptions:
+    def of(cls, options: Any, *, depth_attached: bool = False) -> WriteOptions:
         """From a ``ReplayOptions``."""
-        return cls(options.rrd, options.mcap, options.time_source, options.max_frames)
+        return cls(options.rrd, options.mcap, options.time_source, options.max_frames, depth_attached)
 
 
 def write_outputs(
@@ -112,10 +122,14 @@ def write_outputs(
             if options.rrd is not None
             else None
         )
-        if rrd is None:
+        if rrd is None or getattr(options, "depth_attached", False):
             for r in results:
-                assert mcap is not None
-                mcap.write(r)
+                if rrd is not None:
+                    if r.K is None or (r.depth_raw is None and r.depth_m is None):
+                        raise ReplayError(f"{log}: frame {r.index} came without its depth image")
+                    rrd.write(r)
+                if mcap is not None:
+                    mcap.write(r)
         else:
             pending = iter(results)
             res = next(pending, None)
@@ -132,10 +146,7 @@ def write_outputs(
                             f"{log}: frame {res.index} aligned differently on the second pass (log time "
                             f"{frame.log_time_ns} vs {res.log_time_ns}); is the log being written to?"
                         )
-                    K = None
-                    if frame.camera_info is not None:
-                        K = np.asarray(frame.camera_info.K, dtype=np.float64).reshape(3, 3)
-                    out = with_depth(res, frame.depth, K)
+                    out = with_depth(res, frame.depth, camera_matrix(frame))
                     rrd.write(out)
                     if mcap is not None:
                         mcap.write(out)
@@ -217,14 +228,15 @@ def writer_worker_main() -> int:
 class ConcurrentWriter:
     """:func:`write_outputs` in a second process, fed one result at a time as the estimator produces them.
 
-    The writing pass (re-reading the log for its depth images and input messages, compressing, encoding for
-    Rerun) then runs on the second core while the frames are estimated. A thread was tried first: it made the
-    replay slower (22 against 29 frames/s here: the crop and the writer contend for the GIL). The process is a
-    fresh interpreter (``python -m replay.writeout``) fed through a pipe by a feeder thread, so the caller's
-    script is never re-imported (as ``multiprocessing``'s spawn would) and no torch or OpenMP state is forked.
-    ``put`` blocks when ``max_pending`` results wait (bounded memory); ``finish`` waits for the outputs and
-    raises the writer's error as a :class:`ReplayError`; ``abort`` stops the writer, whose sinks then delete
-    their partial files — also when the pipeline's process dies (the writer reads end of file and aborts).
+    The writing pass (reading the log's input messages through, compressing, encoding for Rerun; re-reading the
+    depth images too unless ``depth_attached``: each output then carries its own) then runs on the second core while
+    the frames are estimated. A thread was tried first: it made the replay slower (22 against 29 frames/s here: the
+    crop and the writer contend for the GIL). The process is a fresh interpreter (``python -m replay.writeout``) fed
+    through a pipe by a feeder thread, so the caller's script is never re-imported (as ``multiprocessing``'s spawn
+    would) and no torch or OpenMP state is forked. ``put`` blocks when ``max_pending`` results wait (bounded
+    memory); ``finish`` waits for the outputs and raises the writer's error as a :class:`ReplayError`; ``abort``
+    stops the writer, whose sinks then delete their partial files — also when the pipeline's process dies (the
+    writer reads end of file and aborts).
     """
 
     def __init__(
@@ -236,6 +248,7 @@ class ConcurrentWriter:
         object_frame: str,
         deflection_scale_m: float | None,
         max_pending: int = 32,
+        depth_attached: bool = False,
     ) -> None:
         import os
         import pickle
@@ -256,7 +269,8 @@ class ConcurrentWriter:
         self._feed_error: BaseException | None = None
         self.busy_s = 0.0
         self._closed = False
-        header = (log, selection, WriteOptions.of(options), object_frame, deflection_scale_m)
+        header = (log, selection, WriteOptions.of(options, depth_attached=depth_attached), object_frame,
+                  deflection_scale_m)
 
         def feed() -> None:
             assert self._proc.stdin is not None

@@ -50,6 +50,7 @@ from virdo_est.infer import (
     AdamConfig,
     AdamSolver,
     GaussNewtonSolver,
+    HyperAffine,
     LatentPrior,
     LevenbergMarquardtSolver,
     LMConfig,
@@ -381,6 +382,7 @@ class Estimator:
         self.k = model.config.contact_dim
         with torch.no_grad():
             self.theta_o: HypoParams = model.object_params([self.obj_idx]).detach()
+            self._affine = HyperAffine.of(model, self.obj_idx)  # Ψ_d's first layers, affine in (c, u)
         full = np.asarray(self.info.mesh_vertices, dtype=np.float32)
         self.nominal, self.faces = _display_mesh(
             full, np.asarray(self.info.mesh_faces, dtype=np.int32), self.config.shape.max_vertices,
@@ -611,7 +613,8 @@ class Estimator:
     def _residual(self, x: np.ndarray, c: np.ndarray, force: np.ndarray | None) -> float:
         if len(x) == 0 or force is None or not np.all(np.isfinite(c)):
             return float("nan")
-        prob = VirdoLatentProblem(self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force)
+        prob = VirdoLatentProblem(self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force,
+                                  affine=self._affine)
         return float(np.abs(prob.evaluate(c)).mean())
 
     def _make(
@@ -692,7 +695,7 @@ class Estimator:
                 prob = VirdoLatentProblem(
                     self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force,
                     estimate_force=estimate_force, free_points=free,
-                    free_weight=self.config.solver.free_space.weight, prior=prior,
+                    free_weight=self.config.solver.free_space.weight, prior=prior, affine=self._affine,
                 )
                 t0 = time.perf_counter()
                 solver = self._warm_solver if self._warm else self._solver

@@ -462,6 +462,64 @@ def _failed(d: int, status: SolveStatus, message: str, t0: float) -> SolveResult
 # --------------------------------------------------------------------------------------------- VIRDO
 
 
+@dataclass(frozen=True)
+class HyperAffine:
+    """Ψ_d's hidden pre-activations as an affine function of the latent c and the normalised force ũ, for one
+    model and object: pre = A_c c + A_u ũ + b0 (stacked over the hyper-network's MLPs), since z = fc2([c ; ũ])
+    is affine and the first layer of each MLP sees [z ; α]. Computed once per estimator (:meth:`of`), so that a
+    frame's :class:`VirdoLatentProblem` costs only ``pre_activation``; like the estimator's cached θ_o it
+    holds the weights of the moment it was made.
+    """
+
+    obj_idx: int
+    A_c: Tensor  # (Σ hidden, k) float64
+    A_u: Tensor  # (Σ hidden, 3) float64
+    b0: Tensor  # (Σ hidden,) float64
+    u_mean: Tensor  # (3,) float64
+    u_std: Tensor  # (3,) float64
+    lasts: list[tuple[Tensor, Tensor]]  # each MLP's last layer (weight, bias), float32
+    spans: list[tuple[int, int]]  # rows lo:hi of each MLP in the stack
+
+    @classmethod
+    def of(cls, model: VirdoModel, obj_idx: int) -> HyperAffine:
+        k = model.config.contact_dim
+        m = model.config.force_code_dim
+        with torch.no_grad():
+            fc2 = model.force.fc2
+            Wc = fc2.weight[:, :k].double()  # (m, k)
+            Wu = fc2.weight[:, k:].double()  # (m, 3)
+            b2 = fc2.bias.double()
+            alpha = model.object_codes.weight[int(obj_idx)].double()
+            Ac, Au, b0, lasts = [], [], [], []
+            for net in model.deform_hyper.nets:
+                first: nn.Linear = net[0]  # type: ignore[index]
+                last: nn.Linear = net[2]  # type: ignore[index]
+                W1 = first.weight.double()
+                Ac.append(W1[:, :m] @ Wc)
+                Au.append(W1[:, :m] @ Wu)
+                b0.append(W1[:, :m] @ b2 + W1[:, m:] @ alpha + first.bias.double())
+                lasts.append((last.weight.detach(), last.bias.detach()))
+            bounds = np.cumsum([0] + [a.shape[0] for a in Ac])
+            return cls(
+                int(obj_idx), torch.cat(Ac), torch.cat(Au), torch.cat(b0), model.u_mean.detach().double().clone(),
+                model.u_std.detach().double().clone(), lasts,
+                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)],
+            )
+
+    def pre_activation(self, force_N: np.ndarray | None) -> tuple[Tensor, Tensor]:
+        """(A, b) float32 with pre = A v + b: v = c for a given force (3,) N, or v = [c ; u_N] (k + 3) when
+        ``force_N`` is None (the force estimated with c)."""
+        with torch.no_grad():
+            if force_N is None:  # ũ = (u − ū)/σ_u: A_u ũ = (A_u/σ_u) u − A_u (ū/σ_u)
+                A = torch.cat([self.A_c, self.A_u / self.u_std], dim=1)
+                b = self.b0 - self.A_u @ (self.u_mean / self.u_std)
+            else:
+                u = torch.as_tensor(np.asarray(force_N, dtype=np.float64).reshape(3))
+                A = self.A_c
+                b = self.b0 + self.A_u @ ((u - self.u_mean) / self.u_std)
+            return A.float().contiguous(), b.float().contiguous()
+
+
 class VirdoLatentProblem(LatentProblem):
     """The VIRDO latent problem of one frame: residuals ``s(x_i; v)`` at the observed points.
 
@@ -470,12 +528,13 @@ class VirdoLatentProblem(LatentProblem):
     the caller; ``points`` (N, 3) float32, *normalised* object frame; ``force_N`` (3,) newtons, object frame
     (the fixture's reaction) — required unless ``estimate_force``; ``free_points`` (M, 3) normalised, samples
     on the camera rays in front of the observed surface, each adding ``free_weight · min(s, 0)``;
-    ``prior`` over the variable v.
+    ``prior`` over the variable v; ``affine``: the model's :class:`HyperAffine` for this object (made here when
+    None; an estimator passes the one it keeps).
 
     The variable v is c (k,) or, with ``estimate_force=True``, ``[c ; u_N]`` (k + 3): z = fc2([c ; ũ]) with
     ũ = (u − ū)/σ_u is affine in v, so each hyper-network MLP's hidden pre-activation is ``A v + b`` with A
-    and b computed here once; a linearisation then costs one pass of Ψ_d's last layers with d + 1 columns, a
-    forward-mode pass of D with d tangents and one forward + reverse pass of O.
+    and b computed here once (from ``affine``); a linearisation then costs one pass of Ψ_d's last layers with
+    d + 1 columns, a forward-mode pass of D with d tangents and one forward + reverse pass of O.
     """
 
     def __init__(
@@ -490,9 +549,9 @@ class VirdoLatentProblem(LatentProblem):
         free_points: np.ndarray | Tensor | None = None,
         free_weight: float = 1.0,
         prior: LatentPrior | None = None,
+        affine: HyperAffine | None = None,
     ) -> None:
         k = model.config.contact_dim
-        m = model.config.force_code_dim
         pts = points if isinstance(points, Tensor) else torch.as_tensor(np.asarray(points, np.float32))
         if pts.dim() != 2 or pts.shape[1] != 3:
             raise InferenceError(f"observed points must be (N, 3), got {tuple(pts.shape)}")
@@ -525,35 +584,13 @@ class VirdoLatentProblem(LatentProblem):
         self.free_weight = float(free_weight)
         x = pts.float() if free is None else torch.cat([pts.float(), free.float()], dim=0)
         self.x = x.unsqueeze(0).contiguous()  # (1, N + M, 3)
-        with torch.no_grad():
-            fc2 = model.force.fc2
-            Wc = fc2.weight[:, :k].double()  # (m, k)
-            Wu = fc2.weight[:, k:].double()  # (m, 3)
-            b2 = fc2.bias.double()
-            u_mean = model.u_mean.double()
-            u_std = model.u_std.double()
-            alpha = model.object_codes.weight[int(obj_idx)].double()
-            if estimate_force:
-                Wv = torch.cat([Wc, Wu / u_std], dim=1)  # z = Wv v + z0
-                z0 = b2 - Wu @ (u_mean / u_std)
-            else:
-                u_t = torch.as_tensor(u, dtype=torch.float64)
-                Wv = Wc
-                z0 = b2 + Wu @ ((u_t - u_mean) / u_std)
-            A_list, b_list, lasts = [], [], []
-            for net in model.deform_hyper.nets:
-                first: nn.Linear = net[0]  # type: ignore[index]
-                last: nn.Linear = net[2]  # type: ignore[index]
-                W1 = first.weight.double()
-                A_list.append(W1[:, :m] @ Wv)
-                b_list.append(W1[:, :m] @ z0 + W1[:, m:] @ alpha + first.bias.double())
-                lasts.append((last.weight.detach(), last.bias.detach()))
-        self._lasts = lasts
+        aff = affine if affine is not None else HyperAffine.of(model, obj_idx)
+        if aff.obj_idx != int(obj_idx):
+            raise InferenceError(f"the HyperAffine is for object {aff.obj_idx}, not {obj_idx}")
+        self._lasts = aff.lasts
         # stacked over the target tensors (one pre-activation product per evaluation); rows lo:hi of target j
-        self._A_all = torch.cat(A_list, dim=0).float()  # (Σ hidden, d)
-        self._b_all = torch.cat(b_list, dim=0).float()  # (Σ hidden,)
-        bounds = np.cumsum([0] + [a.shape[0] for a in A_list])
-        self._spans = [(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+        self._A_all, self._b_all = aff.pre_activation(None if estimate_force else u)
+        self._spans = aff.spans
         self._shapes = model.deform_hyper.shapes
         self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 

@@ -247,10 +247,27 @@ def _estimate_messages(path: Path) -> list[tuple[str, int, bytes]]:
                 if c.topic.startswith("/virdo_est/")]
 
 
+def _rrd_depth_images(path: Path) -> dict[int, bytes]:
+    """frame → the raw bytes of its DepthImage in a Rerun recording (read with rerun's own reader)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[int, bytes] = {}
+    for chunk in RrdReader(path).store().stream():
+        if chunk.entity_path != "/world/camera/depth":
+            continue
+        rb = chunk.to_record_batch()
+        if "DepthImage:buffer" not in rb.schema.names:
+            continue
+        for frame, buf in zip(rb.column("frame").to_pylist(), rb.column("DepthImage:buffer").to_pylist(), strict=True):
+            out[int(frame)] = bytes(buf[0])
+    return out
+
+
 def test_concurrent_writer_gives_the_outputs_of_the_sequential_one(sessions: dict[str, SessionInfo],
                                                                     tmp_path: Path) -> None:
-    """The writer process (the default without smoothing) and the in-process writing pass write the same estimate
-    messages, byte for byte, and Rerun recordings with the same entities."""
+    """The writer process (the default without smoothing: the depth images come with the estimates through the
+    pipe) and the in-process writing pass (which re-reads them from the log) write the same estimate messages,
+    byte for byte, and Rerun recordings with the same entities and the same depth images."""
     from rerun.chunk import RrdReader
 
     info = sessions["mcap"]
@@ -266,6 +283,10 @@ def test_concurrent_writer_gives_the_outputs_of_the_sequential_one(sessions: dic
     assert a == b
     ents = [set(RrdReader(outs[m]["rrd"]).store().schema().entity_paths()) for m in (True, False)]
     assert ents[0] == ents[1]
+    depth = [_rrd_depth_images(outs[m]["rrd"]) for m in (True, False)]
+    assert sorted(depth[0]) == list(range(10))
+    assert depth[0] == depth[1]
+    assert len(set(depth[0].values())) == 10  # ten different images, not one repeated
     assert sorted(p.name for p in tmp_path.iterdir()) == ["False.mcap", "False.rrd", "True.mcap", "True.rrd"]
 
 

@@ -16,6 +16,7 @@ from virdo_est.errors import VirdoError
 from virdo_est.infer import (
     AdamConfig,
     AdamSolver,
+    HyperAffine,
     LatentPrior,
     LatentProblem,
     LevenbergMarquardtSolver,
@@ -113,6 +114,30 @@ def test_residuals_and_jacobian_match_the_model(model: VirdoModel) -> None:
     assert np.abs(J_ref).max() > 1e-5
     assert np.allclose(r, s_ref[0].numpy(), atol=1e-6)
     assert np.allclose(J, J_ref[0].numpy(), atol=1e-5 * np.abs(J_ref.numpy()).max())
+
+
+def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None:
+    """The estimator makes Ψ_d's affine first layers once and hands them to every frame's problem."""
+    rng = np.random.default_rng(4)
+    with torch.no_grad():
+        theta_o = model.object_params([0])
+    pts = rng.uniform(-1, 1, (120, 3))
+    aff = HyperAffine.of(model, 0)
+    cases: list[tuple[dict, np.ndarray]] = [
+        ({"force_N": U}, rng.normal(0, 0.5, K)),
+        ({"estimate_force": True}, np.r_[rng.normal(0, 0.5, K), U]),
+    ]
+    for kw, v in cases:
+        own = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, **kw)
+        shared = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, affine=aff, **kw)
+        (r0, J0), (r1, J1) = own.linearize(v), shared.linearize(v)
+        assert np.abs(J0).max() > 1e-5
+        assert np.allclose(r0, r1, atol=1e-6)
+        assert np.allclose(J0, J1, atol=1e-6 * np.abs(J0).max())
+    other_force = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, force_N=-10 * U, affine=aff)
+    assert np.abs(other_force.evaluate(v[:K]) - shared.evaluate(v)).max() > 1e-3  # its force still counts
+    with pytest.raises(VirdoError, match="HyperAffine is for object 0"):
+        VirdoLatentProblem(model, obj_idx=1, theta_o=theta_o, points=pts, force_N=U, affine=aff)
 
 
 def test_joint_force_jacobian_and_free_space_terms_match_autodiff(model: VirdoModel) -> None:
