@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os as _os
 
-from _machine import cpu_model  # benchmarks/_machine.py
+from _machine import cpu_model, speed_probe  # benchmarks/_machine.py
 
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
 
@@ -255,9 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     load1 = os.getloadavg()
     machine = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch_threads": args.threads,
                "torch": torch.__version__, "python": platform.python_version(),
-               "loadavg_start": load0, "loadavg_end": load1}
+               "loadavg_start": load0, "loadavg_end": load1, "speed_probe": speed_probe()}
     print(f"\nmachine: {machine['cpu']}, {machine['cores']} cores, torch {machine['torch']} with "
-          f"{args.threads} threads; load average {load0[0]:.2f} → {load1[0]:.2f}")
+          f"{args.threads} threads; load average {load0[0]:.2f} → {load1[0]:.2f}; speed probe {machine['speed_probe']}")
     if args.json:
         out = {"args": vars(args), "machine": machine, "objects": per_obj, "mean": mean, "ratios": ratios,
                "config": base.to_dict()}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os as _os
 
-from _machine import cpu_model  # benchmarks/_machine.py
+from _machine import cpu_model, speed_probe  # benchmarks/_machine.py
 
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
 
@@ -51,7 +51,7 @@ def main() -> None:
     )  # fmt: skip
     sim_s = time.perf_counter() - t0
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, torch threads "
-          f"{args.threads}, load average {os.getloadavg()[0]:.2f}")
+          f"{args.threads}, load average {os.getloadavg()[0]:.2f}, speed probe {speed_probe()}")
     print(f"session: {info.frames} frames of {info.object} ({info.duration_s:.1f} s), simulated in {sim_s:.1f} s, "
           f"{info.log_path}")
     for smooth, write in (("none", True), ("rts", True), ("none", False)):

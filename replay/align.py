@@ -24,7 +24,7 @@ import itertools
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -32,6 +32,8 @@ from replay.errors import ReplayError
 from replay.records import CameraInfo, DepthImage, Frame, TransformStamped, WrenchStamped
 from replay.sources.base import LogSource
 from replay.topics import TopicSelection
+
+T = TypeVar("T")
 
 TimeSource = Literal["header", "log"]
 
@@ -252,3 +254,71 @@ def first_frames(
     aligner = frames(source, selection, time_source=time_source)
     out: Iterator[Frame] = aligner if max_frames is None else itertools.islice(aligner, max_frames)
     return out, aligner.stats
+
+
+class Prefetch(Iterator[T]):
+    """Iterate ``items`` in a background thread, up to ``depth`` items ahead (a bounded queue).
+
+    For the log: decompressing and decoding the next depth images (zstd and numpy release the GIL) overlaps the
+    estimation of the current one. Exceptions raised by ``items`` are re-raised here, in the consumer, at the
+    position where they occurred; :meth:`close` (or garbage collection of the consumer's loop) stops the thread.
+    The wrapped iterator is only ever advanced by the thread.
+    """
+
+    _DONE = object()
+
+    def __init__(self, items: Iterator[T], *, depth: int = 4, name: str = "virdo-est-prefetch") -> None:
+        import queue
+        import threading
+
+        if depth < 1:
+            raise ValueError(f"prefetch depth must be >= 1, got {depth}")
+        self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._finished = False
+
+        def run() -> None:
+            try:
+                for item in items:
+                    if not self._put(item):
+                        return
+                self._put(Prefetch._DONE)
+            except BaseException as exc:  # handed to the consumer
+                self._put(_Raised(exc))
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def _put(self, item: Any) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def __next__(self) -> T:
+        if self._finished:
+            raise StopIteration
+        item = self._queue.get()
+        if item is Prefetch._DONE:
+            self._finished = True
+            raise StopIteration
+        if isinstance(item, _Raised):
+            self._finished = True
+            raise item.exc
+        return item
+
+    def close(self) -> None:
+        """Stop the thread (it exits after at most one more item) and wait for it."""
+        self._finished = True
+        self._stop.set()
+        self._thread.join()
+
+
+@dataclass(frozen=True)
+class _Raised:
+    exc: BaseException

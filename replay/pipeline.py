@@ -39,7 +39,7 @@ from calibration import (
     tare,
 )
 from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
-from replay.align import first_frames
+from replay.align import Prefetch, first_frames
 from replay.errors import ReplayError
 from replay.records import Frame
 from replay.topics import TopicOverrides
@@ -107,7 +107,9 @@ class ReplayOptions:
 
 @dataclass
 class StageTimes:
-    """Wall time per pipeline stage (s)."""
+    """Wall time per pipeline stage (s), as the estimating process waits for it: ``read`` is the wait for the
+    next aligned frame (small where a prefetching thread reads ahead, i.e. without a writer process), ``write``
+    the wait for the writer (a full queue, then its last frames and closing the files)."""
 
     read: float = 0.0
     crop: float = 0.0
@@ -625,10 +627,14 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         from replay.writeout import camera_matrix, frame_output, with_depth
         flags: dict[str, int] = {}
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
+        prefetch: Prefetch[Frame] | None = None
         try:
             t_read = time.perf_counter()
             frames_iter, stats = first_frames(source, selection, time_source=opts.time_source,
                                               max_frames=opts.max_frames)
+            if writer is None:  # a core is free: a thread reads and decodes the next frames meanwhile (beside the
+                # writer process it only competed for the cores, no faster); closed below, before the log
+                frames_iter = prefetch = Prefetch(frames_iter, depth=4)
             while True:
                 try:
                     frame = next(frames_iter)
@@ -665,6 +671,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 writer.abort()
             raise
         finally:
+            if prefetch is not None:
+                prefetch.close()
             bar.close()
 
     outputs: dict[str, str] = {}

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from replay.align import frames
+from replay.align import Prefetch, frames
 from replay.errors import ReplayError, TopicError
 from replay.records import DepthImage, RawMessage, Record, WrenchStamped
 from replay.sources import open_log
@@ -201,3 +201,45 @@ def test_memory_stays_bounded_over_a_long_stream() -> None:
         np.testing.assert_allclose(f.wrench.force[0], f.stamp_ns / ms)
     assert count == n_frames
     assert peak < 600  # far below the 19 800 samples of the stream
+
+
+def test_prefetch_keeps_the_order_and_raises_where_the_source_failed() -> None:
+    def items() -> Iterator[int]:
+        yield from range(7)
+        raise ReplayError("log.mcap: chunk 3 is truncated")
+
+    pf = Prefetch(items(), depth=2)
+    got = [next(pf) for _ in range(7)]
+    with pytest.raises(ReplayError, match="chunk 3 is truncated"):
+        next(pf)
+    assert got == list(range(7))
+    assert list(pf) == []  # finished: no second error, no hang
+    pf.close()
+    assert list(Prefetch(iter(range(100)), depth=3)) == list(range(100))
+    with pytest.raises(ValueError, match="depth must be >= 1"):
+        Prefetch(iter([]), depth=0)
+
+
+def test_prefetch_close_stops_reading_early() -> None:
+    """The consumer stops after two items: the thread stops within its queue's depth and the wrapped source is not
+    read to its end (the pipeline closes the log right after)."""
+    import threading
+
+    read: list[int] = []
+    many = threading.Event()
+
+    def items() -> Iterator[int]:
+        for i in range(10_000):
+            read.append(i)
+            if i > 20:
+                many.set()
+            yield i
+
+    pf = Prefetch(items(), depth=4)
+    assert [next(pf), next(pf)] == [0, 1]
+    pf.close()
+    assert not pf._thread.is_alive()
+    assert len(read) <= 2 + 4 + 2  # two consumed, the queue's four, the one being put and the one after
+    assert not many.is_set()
+    with pytest.raises(StopIteration):
+        next(pf)
