@@ -5,7 +5,10 @@ smooth, write: the estimator's wait for the writer process; writer_process: that
 accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
 mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS, and the machine.
 
-    python benchmarks/session.py --frames 300 --object spatula --model default
+    python benchmarks/session.py --frames 300 --object spatula --model default [--repeat 3]
+
+The real-time factor counts the whole replay, start-up included (imports, model, tare: a fixed cost that a 10 s
+session feels and a 10 min one does not); the line after it gives the rate after the start-up.
 """
 
 from __future__ import annotations
@@ -32,6 +35,9 @@ def main() -> None:
     ap.add_argument("--format", default="mcap", choices=["mcap", "ros1", "ros2"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="replays per configuration; the one with the median wall time is reported (a shared "
+                         "host's speed drifts by 10-20 %% from one run to the next)")
     ap.add_argument("--out", type=Path, default=None, help="Folder for the session and outputs (default: a temp dir).")
     args = ap.parse_args()
 
@@ -55,19 +61,27 @@ def main() -> None:
     print(f"session: {info.frames} frames of {info.object} ({info.duration_s:.1f} s), simulated in {sim_s:.1f} s, "
           f"{info.log_path}")
     for smooth, write in (("none", True), ("rts", True), ("none", False)):
-        rep = replay_log(
-            info.log_path,
-            ReplayOptions(model=args.model, object_name=args.object, smooth=smooth,  # type: ignore[arg-type]
-                          rrd=out / f"replay_{smooth}.rrd" if write else None,
-                          mcap=out / f"replay_{smooth}.annotated.mcap" if write else None,
-                          progress=False),
-        )  # fmt: skip
+        runs = []
+        for _ in range(max(1, args.repeat)):
+            runs.append(replay_log(
+                info.log_path,
+                ReplayOptions(model=args.model, object_name=args.object, smooth=smooth,  # type: ignore[arg-type]
+                              rrd=out / f"replay_{smooth}.rrd" if write else None,
+                              mcap=out / f"replay_{smooth}.annotated.mcap" if write else None,
+                              progress=False),
+            ))  # fmt: skip
+        runs.sort(key=lambda r: r.wall_s)
+        rep = runs[len(runs) // 2]
         stages = ", ".join(f"{k} {v:.2f} s" for k, v in rep.stage_s.items())
         what = ".rrd + annotated .mcap" if write else "no outputs (estimation only)"
         print(f"\n--smooth {smooth}, {what}: {rep.frames} frames ({rep.frames_flagged} flagged) in "
               f"{rep.wall_s:.2f} s: {rep.fps:.1f} frames/s, {rep.realtime_factor:.2f}x real time "
               f"(evaluation against the truth {rep.evaluation_s:.1f} s, not counted)")
         print(f"  stages: {stages}")
+        steady = rep.wall_s - rep.stage_s["start"]
+        spread = f"; the {len(runs)} runs took {', '.join(f'{r.wall_s:.2f}' for r in runs)} s" if len(runs) > 1 else ""
+        print(f"  after the start-up ({rep.stage_s['start']:.2f} s): {rep.frames / steady:.1f} frames/s, "
+              f"{rep.duration_s / steady:.2f}x real time{spread}")
         if rep.accuracy is not None:
             a = rep.accuracy
             print(f"  accuracy: cd_mean x1e3 {a['cd_mean'] * 1e3:.3f} (median {a['cd_median'] * 1e3:.3f}), "

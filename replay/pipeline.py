@@ -109,8 +109,11 @@ class ReplayOptions:
 class StageTimes:
     """Wall time per pipeline stage (s), as the estimating process waits for it: ``read`` is the wait for the
     next aligned frame (small where a prefetching thread reads ahead, i.e. without a writer process), ``write``
-    the wait for the writer (a full queue, then its last frames and closing the files)."""
+    the wait for the writer (a full queue, then its last frames and closing the files); ``start`` everything
+    before the first frame (imports, loading the model and the log's index, the tare, starting the writer: a
+    fixed cost, ~1.5 s here, that a long recording amortises)."""
 
+    start: float = 0.0
     read: float = 0.0
     crop: float = 0.0
     solve: float = 0.0
@@ -630,6 +633,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         prefetch: Prefetch[Frame] | None = None
         try:
             t_read = time.perf_counter()
+            times.start = t_read - wall0
             frames_iter, stats = first_frames(source, selection, time_source=opts.time_source,
                                               max_frames=opts.max_frames)
             if writer is None:  # a core is free: a thread reads and decodes the next frames meanwhile (beside the

@@ -225,6 +225,22 @@ def writer_worker_main() -> int:
     return answer("ok", outputs)
 
 
+def _widen_pipe(pipe: Any, size: int = 1 << 20) -> None:
+    """Give a pipe a ``size``-byte buffer (Linux; the unprivileged limit is 1 MiB; elsewhere a no-op): a frame's
+    output (~0.7 MB with its depth image) then passes in one write instead of ~11 of the default 64 KiB, each of
+    which woke the writer and handed the GIL back and forth between the feeder thread and the estimator
+    (6.5 against 7.4 s for 300 frames here)."""
+    try:
+        import fcntl
+    except ImportError:
+        return
+    op = getattr(fcntl, "F_SETPIPE_SZ", None)
+    if op is None or pipe is None:
+        return
+    with contextlib.suppress(OSError):
+        fcntl.fcntl(pipe.fileno(), op, size)
+
+
 class ConcurrentWriter:
     """:func:`write_outputs` in a second process, fed one result at a time as the estimator produces them.
 
@@ -265,6 +281,7 @@ class ConcurrentWriter:
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "replay.writeout"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env
         )
+        _widen_pipe(self._proc.stdin)
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
         self._feed_error: BaseException | None = None
         self.busy_s = 0.0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -324,3 +325,18 @@ def test_a_writer_process_that_dies_at_once_is_one_error(sessions: dict[str, Ses
         replay_log(sessions["mcap"].log_path, ReplayOptions(model=MODEL, rrd=tmp_path / "x.rrd", progress=False,
                                                             max_frames=4))
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="F_SETPIPE_SZ is Linux's")
+def test_the_writer_pipe_takes_a_frame_in_one_write() -> None:
+    import fcntl
+
+    from replay.writeout import _widen_pipe
+
+    r, w = os.pipe()
+    with os.fdopen(r, "rb") as fr, os.fdopen(w, "wb") as fw:
+        before = fcntl.fcntl(fw.fileno(), fcntl.F_GETPIPE_SZ)
+        _widen_pipe(fw)
+        assert before < 1 << 20
+        assert fcntl.fcntl(fw.fileno(), fcntl.F_GETPIPE_SZ) >= 1 << 20
+        _widen_pipe(fr, size=1 << 40)  # beyond the limit: ignored, no error
