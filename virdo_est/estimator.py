@@ -563,9 +563,8 @@ class Estimator:
             return empty, empty, True
         cfg = self.config.shape
         with torch.no_grad():
-            ct = torch.as_tensor(np.asarray(c, dtype=np.float32)).reshape(1, self.k)
-            ut = torch.as_tensor(np.asarray(force_N, dtype=np.float32)).reshape(1, 3)
-            theta_d = self.model.deform_params_from_contact(ct, ut, [self.obj_idx])
+            theta_d = self._affine.theta(np.asarray(c).reshape(self.k), np.asarray(force_N).reshape(3),
+                                         self.model.deform_hyper.shapes)
             p = self._nominal_t
             if init is not None and init.shape == self.nominal.shape and np.all(np.isfinite(init)):
                 x = torch.as_tensor(self.info.to_normalised(init))[None]

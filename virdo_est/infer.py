@@ -29,6 +29,7 @@ import enum
 import itertools
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
@@ -505,6 +506,17 @@ class HyperAffine:
                 model.u_std.detach().double().clone(), lasts,
                 [(int(a), int(b)) for a, b in itertools.pairwise(bounds)],
             )
+
+    def theta(self, c: np.ndarray, force_N: np.ndarray, shapes: Sequence[tuple[int, int]]) -> HypoParams:
+        """θ_d (batch 1, float32) for a contact feature c (k,) and a force (3,) N: the hyper-network's value,
+        one product per MLP instead of its module calls; ``shapes``: the hypo-network's (out, in) layers."""
+        with torch.no_grad():
+            A, b = self.pre_activation(force_N)
+            hidden = torch.relu(torch.addmv(b, A, torch.as_tensor(np.asarray(c, dtype=np.float32))))
+            outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self.spans, self.lasts, strict=True)]
+            weights = tuple(outs[2 * i].reshape(1, o, n) for i, (o, n) in enumerate(shapes))
+            biases = tuple(outs[2 * i + 1].reshape(1, o) for i, (o, _n) in enumerate(shapes))
+            return HypoParams(weights, biases)
 
     def pre_activation(self, force_N: np.ndarray | None) -> tuple[Tensor, Tensor]:
         """(A, b) float32 with pre = A v + b: v = c for a given force (3,) N, or v = [c ; u_N] (k + 3) when

@@ -136,6 +136,16 @@ def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None
         assert np.allclose(J0, J1, atol=1e-6 * np.abs(J0).max())
     other_force = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, force_N=-10 * U, affine=aff)
     assert np.abs(other_force.evaluate(v[:K]) - shared.evaluate(v)).max() > 1e-3  # its force still counts
+    # its θ_d is the hyper-network's, for any force
+    for c, u in ((rng.normal(0, 0.5, K), U), (rng.normal(0, 0.5, K), -3 * U)):
+        th = aff.theta(c, u, model.deform_hyper.shapes)
+        with torch.no_grad():
+            ref = model.deform_params_from_contact(
+                torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(u, dtype=torch.float32)[None], [0]
+            )
+        for a, b in zip(th.weights + th.biases, ref.weights + ref.biases, strict=True):
+            assert a.shape == b.shape
+            assert torch.allclose(a, b, atol=1e-5 * float(b.abs().max()))
     with pytest.raises(VirdoError, match="HyperAffine is for object 0"):
         VirdoLatentProblem(model, obj_idx=1, theta_o=theta_o, points=pts, force_N=U, affine=aff)
 
