@@ -228,8 +228,9 @@ def writer_worker_main() -> int:
 def _widen_pipe(pipe: Any, size: int = 1 << 20) -> None:
     """Give a pipe a ``size``-byte buffer (Linux; the unprivileged limit is 1 MiB; elsewhere a no-op): a frame's
     output (~0.7 MB with its depth image) then passes in one write instead of ~11 of the default 64 KiB, each of
-    which woke the writer and handed the GIL back and forth between the feeder thread and the estimator
-    (6.5 against 7.4 s for 300 frames here)."""
+    which woke the writer and handed the GIL back and forth between the feeder thread and the estimator (300
+    frames here: 6.5 against 7.4 s in three alternating pairs, but no clear difference in five later pairs on a
+    noisier host)."""
     try:
         import fcntl
     except ImportError:
