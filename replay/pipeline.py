@@ -111,7 +111,8 @@ class StageTimes:
     next aligned frame (small where a prefetching thread reads ahead, i.e. without a writer process), ``write``
     the wait for the writer (a full queue, then its last frames and closing the files); ``start`` everything
     before the first frame (imports, loading the model and the log's index, the tare, starting the writer: a
-    fixed cost, ~1.5 s here, that a long recording amortises)."""
+    fixed cost that a long recording amortises; 1.0–1.4 s from a fresh process here, 0.3 s with the libraries
+    already imported)."""
 
     start: float = 0.0
     read: float = 0.0
