@@ -78,7 +78,7 @@ def main() -> None:
               f"{rep.wall_s:.2f} s: {rep.fps:.1f} frames/s, {rep.realtime_factor:.2f}x real time "
               f"(evaluation against the truth {rep.evaluation_s:.1f} s, not counted)")
         print(f"  stages: {stages}")
-        steady = rep.wall_s - rep.stage_s.get("start", 0.0)
+        steady = rep.wall_s - rep.stage_s.get("start", 0.0)  # (rep.realtime_factor_after_start, for old checkouts too)
         spread = f"; the {len(runs)} runs took {', '.join(f'{r.wall_s:.2f}' for r in runs)} s" if len(runs) > 1 else ""
         print(f"  after the start-up ({rep.stage_s.get('start', 0.0):.2f} s): {rep.frames / steady:.1f} frames/s, "
               f"{rep.duration_s / steady:.2f}x real time{spread}")

@@ -28,7 +28,8 @@ class DemoResult:
         r = self.report
         lines = [
             f"simulated {r.frames} frames of {r.object} in {self.simulate_s:.1f} s -> {self.session}",
-            f"replayed at {r.fps:.1f} frames/s ({r.realtime_factor:.2f}x real time), "
+            f"replayed at {r.fps:.1f} frames/s ({r.realtime_factor:.2f}x real time; "
+            f"{r.realtime_factor_after_start:.2f}x after the {r.stage_s.get('start', 0.0):.1f} s start-up), "
             f"{r.frames_flagged} frame(s) flagged, smoothing: {r.smooth}",
         ]
         if r.accuracy is not None:

@@ -190,9 +190,16 @@ class ReplayReport:
     evaluation_s: float = 0.0
     """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
 
+    @property
+    def realtime_factor_after_start(self) -> float:
+        """Recording duration ÷ the wall time after the start-up (``stage_s["start"]``): the rate a long recording
+        approaches, where the fixed start-up no longer counts."""
+        steady = self.wall_s - float(self.stage_s.get("start", 0.0))
+        return self.duration_s / steady if steady > 0 else math.inf
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
-        return asdict(self)
+        """JSON-ready dict (with ``realtime_factor_after_start``)."""
+        return {**asdict(self), "realtime_factor_after_start": self.realtime_factor_after_start}
 
 
 # ---------------------------------------------------------------------------------------------------------

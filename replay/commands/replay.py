@@ -18,7 +18,8 @@ def _summary_table(report: object) -> str:
         f"object            {report.object} (frame {report.object_frame}), model {report.model}",
         f"frames            {report.frames} ({report.frames_estimated} estimated, {report.frames_flagged} flagged)",
         f"speed             {report.fps:.1f} frames/s, {report.realtime_factor:.2f}x real time "
-        f"({report.wall_s:.1f} s for {report.duration_s:.1f} s of recording)",
+        f"({report.wall_s:.1f} s for {report.duration_s:.1f} s of recording; "
+        f"{report.realtime_factor_after_start:.2f}x after the {report.stage_s.get('start', 0.0):.1f} s start-up)",
         "stages (s)        " + ", ".join(f"{k} {v:.2f}" for k, v in report.stage_s.items()),
         f"F/T compensation  {report.tare}",
     ]

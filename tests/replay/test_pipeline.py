@@ -115,6 +115,11 @@ def test_end_to_end_each_format(fmt: str, sessions: dict[str, SessionInfo], repl
         assert key in js
     for key in ("cd_mean", "deflection_err_m_mean", "tip_deflection_err_m_mean"):
         assert np.isfinite(js["accuracy"][key])
+    # the start-up is part of the wall time, and the rate after it is the faster one
+    assert 0 < js["stage_s"]["start"] < js["wall_s"]
+    assert js["realtime_factor_after_start"] > js["realtime_factor"] > 0
+    assert js["realtime_factor_after_start"] == pytest.approx(
+        js["duration_s"] / (js["wall_s"] - js["stage_s"]["start"]))
     assert outs["png"].stat().st_size > 10_000
 
     # the annotated log, read by rosbags: every input topic with its count, plus the estimates, one per frame
