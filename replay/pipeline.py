@@ -381,6 +381,18 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
     )
 
 
+def _slimmed(result: FrameResult, *, shape: bool, cloud: bool) -> FrameResult:
+    """``result`` without its estimate's vertex arrays (``shape=False``) and without its cloud (``cloud=False``):
+    what the pipeline holds of a frame that has been written."""
+    from virdo_est.estimator import without_shape
+
+    if not shape:
+        result = replace(result, estimate=without_shape(result.estimate))
+    if not cloud:
+        result = replace(result, cloud_m=np.zeros((0, 3), dtype=np.float32))
+    return result
+
+
 def _world_poses(pre: SessionPreprocessor, frame: Frame) -> tuple[F64 | None, F64 | None]:
     """The object's and the camera's poses (4, 4) in the object's TF root at the frame's stamp (for Rerun)."""
     tf = pre.tf
@@ -624,7 +636,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         elif ft is None:
             ft = FTCalibration(bias_force_N=np.zeros(3), bias_torque_Nm=np.zeros(3))
         pre = SessionPreprocessor(calibration=calib_file, ft=ft, config=pre_config)
-        estimator = Estimator(model, object=obj_name, config=EstimatorConfig())
+        # bounded memory on long logs: the estimator's history keeps no shape arrays (smoothing recomputes them)
+        estimator = Estimator(model, object=obj_name, config=EstimatorConfig(keep_shapes=False))
         deflection_scale = opts.deflection_scale_m or 0.05 * float(np.ptp(nominal_m, axis=0).max())
         writing = opts.rrd is not None or opts.mcap is not None
         writer = None
@@ -639,6 +652,11 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         flags: dict[str, int] = {}
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
         prefetch: Prefetch[Frame] | None = None
+        # what each frame's result must keep once the writer has it: shapes for the comparison with the truth and
+        # for writing in process at the end; clouds for the latter and for the smoothed outputs (~80 kB a frame in
+        # all: 1.5 GB per 10 minutes at 30 Hz, against ~2 kB for the report's scalars)
+        later = writing and writer is None
+        keep_shapes, keep_clouds = truth is not None or later, later or opts.smooth == "rts"
         try:
             t_read = time.perf_counter()
             times.start = t_read - wall0
@@ -660,6 +678,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                     writer.put(with_depth(frame_output(results[-1], object_frame=object_frame), frame.depth,
                                           camera_matrix(frame)))
                     times.write += time.perf_counter() - t_put  # only the time the estimator waits for it
+                results[-1] = _slimmed(results[-1], shape=keep_shapes and opts.smooth == "none", cloud=keep_clouds)
                 bar.update(1)
                 t_read = time.perf_counter()
             if not results:
@@ -676,6 +695,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                         writer.put(frame_output(smoothed[-1], object_frame=object_frame))
                         times.write += time.perf_counter() - t_put
                         t0 += time.perf_counter() - t_put
+                    smoothed[-1] = _slimmed(smoothed[-1], shape=keep_shapes, cloud=later)
                 times.smooth += time.perf_counter() - t0
                 results = smoothed
         except BaseException:

@@ -254,6 +254,12 @@ class EstimatorConfig:
     filter: FilterConfig = field(default_factory=FilterConfig)
     force: ForceConfig = field(default_factory=ForceConfig)
     shape: ShapeConfig = field(default_factory=ShapeConfig)
+    keep_shapes: bool = True
+    """Whether the history (``estimates``, the smoother's input) keeps each frame's vertex and deflection arrays
+    (~65 kB a frame for a 1400-vertex mesh: 1 GB per 10 minutes at 30 Hz). False keeps every other field of each
+    estimate, with empty ``vertices_m`` / ``deflection_m``: memory per frame is then ~5 kB, ``step`` still returns
+    the full estimate, and smoothing recomputes every shape (the replay pipeline, which streams the shapes out,
+    runs this way)."""
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict of the resolved config (saved next to outputs)."""
@@ -769,7 +775,8 @@ class Estimator:
         )
         if c_used is not None:
             self._last_c, self._last_cov = np.asarray(c_used).copy(), None if cov_used is None else cov_used.copy()
-        self._records.append(_FrameRecord(t_ns, x, None if force is None else force.copy(), source, est))
+        kept = est if self.config.keep_shapes else without_shape(est)
+        self._records.append(_FrameRecord(t_ns, x, None if force is None else force.copy(), source, kept))
         return est
 
     def run(self, frames: Iterable[EstimatorFrame | Sequence[Any]]) -> list[ShapeEstimate]:
@@ -789,7 +796,8 @@ class Estimator:
 
     @property
     def estimates(self) -> list[ShapeEstimate]:
-        """The forward estimates so far, one per ``step``."""
+        """The forward estimates so far, one per ``step`` (without their shape arrays when
+        ``config.keep_shapes`` is False)."""
         return [r.estimate for r in self._records]
 
     def smooth(self) -> list[ShapeEstimate]:
@@ -809,8 +817,8 @@ class Estimator:
         xs, Ps = self.filter.smooth()
         for i, rec in enumerate(self._records):
             est = rec.estimate
-            if not np.all(np.isfinite(xs[i])):
-                yield est
+            if not np.all(np.isfinite(xs[i])):  # no filter state: the forward estimate, its shape made again if dropped
+                yield est if self.config.keep_shapes else self._reshaped(rec)
                 continue
             c, cov = xs[i], Ps[i]
             force = rec.force if rec.force is not None else est.force_N
@@ -826,6 +834,15 @@ class Estimator:
             )
             yield replace(new, measurement=est.measurement, measurement_cov=est.measurement_cov,
                           solve_status=est.solve_status)
+
+    def _reshaped(self, rec: _FrameRecord) -> ShapeEstimate:
+        """A history record's forward estimate with its shape recomputed (``keep_shapes=False``)."""
+        est = rec.estimate
+        if not np.all(np.isfinite(est.latent)):
+            verts, defl = self.nominal_m.copy(), np.zeros_like(self.nominal_m)
+        else:
+            verts, defl, _ = self.shape_from_latent(est.latent, est.force_N)
+        return replace(est, vertices_m=verts, deflection_m=defl)  # its tip and largest deflection were kept
 
     def marching_cubes_mesh(
         self, estimate: ShapeEstimate, *, resolution: int | None = None
@@ -850,6 +867,12 @@ class Estimator:
         grid = evaluate_sdf_grid(sdf, GridConfig(resolution=res))
         mesh = marching_cubes(grid)
         return self.info.to_metres(mesh.vertices), np.asarray(mesh.faces, dtype=np.int32)
+
+
+def without_shape(est: ShapeEstimate) -> ShapeEstimate:
+    """``est`` with empty ``vertices_m`` and ``deflection_m`` (every other field kept): what a long history holds."""
+    empty = np.zeros((0, 3))
+    return replace(est, vertices_m=empty, deflection_m=empty)
 
 
 def _display_mesh(

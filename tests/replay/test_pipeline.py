@@ -345,3 +345,26 @@ def test_the_writer_pipe_takes_a_frame_in_one_write() -> None:
         assert before < 1 << 20
         assert fcntl.fcntl(fw.fileno(), fcntl.F_GETPIPE_SZ) >= 1 << 20
         _widen_pipe(fr, size=1 << 40)  # beyond the limit: ignored, no error
+
+
+@pytest.mark.parametrize("smooth", ["none", "rts"])
+def test_what_the_pipeline_keeps_of_written_frames_does_not_change_the_outputs(
+    smooth: str, sessions: dict[str, SessionInfo], tmp_path: Path
+) -> None:
+    """Without a truth sidecar the pipeline drops each written frame's shape and cloud (bounded memory on long
+    logs); with one it keeps them for the comparison. The estimates written are the same byte for byte, and the
+    report's per-frame scalars (the PNG's series) too."""
+    info = sessions["mcap"]
+    msgs, reports = [], []
+    for use_truth in (True, False):
+        out = tmp_path / f"{smooth}_{use_truth}.mcap"
+        opts = ReplayOptions(model=MODEL, object_name=info.object, mcap=out, smooth=smooth,  # type: ignore[arg-type]
+                             progress=False, max_frames=8, use_truth=use_truth)
+        rep = replay_log(info.log_path, opts)
+        msgs.append(_estimate_messages(out))
+        reports.append(rep)
+    assert len(msgs[0]) > 8
+    assert msgs[0] == msgs[1]
+    assert reports[0].accuracy is not None
+    assert reports[1].accuracy is None
+    assert reports[0].frames_flagged == reports[1].frames_flagged

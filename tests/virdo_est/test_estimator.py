@@ -392,3 +392,33 @@ def test_the_reduced_mesh_bends_like_the_full_one() -> None:
     a, b = samples(v_full, full.faces), samples(v_small, small.faces)
     floor = chamfer_distance(a, samples(v_full, full.faces))
     assert chamfer_distance(a, b) < 1.5 * floor
+
+
+def test_a_history_without_shapes_gives_the_same_estimates_and_smoothing(model: VirdoModel) -> None:
+    """``keep_shapes=False`` (the replay's bounded memory): ``step`` returns the same estimates, the history holds
+    them without vertex arrays, and the smoother gives the same codes and (within the shape solver's tolerance) the
+    same shapes — also for the leading frame that has no filter state and keeps its forward estimate."""
+    rng = np.random.default_rng(3)
+    T = 12
+    codes = smooth_codes(T, rng)
+    seq = model_sequence(model, "ball", codes, np.tile(U, (T, 1)), n_points=150, noise_sigma=2e-3, rng=rng)
+    frames = [(np.zeros((0, 3)), U, seq[0].t_ns)] + [(f.points_m, f.force_N, f.t_ns) for f in seq[1:]]
+    full = Estimator(model, object="ball")
+    light = Estimator(model, object="ball", config=EstimatorConfig(keep_shapes=False))
+    out_full, out_light = full.run(frames), light.run(frames)
+    V = model.objects[0].mesh_vertices.shape[0]
+    for a, b in zip(out_full, out_light, strict=True):
+        assert b.vertices_m.shape == (V, 3)
+        assert np.array_equal(a.vertices_m, b.vertices_m)
+        assert np.array_equal(a.latent, b.latent, equal_nan=True)
+    assert all(e.vertices_m.shape == (0, 3) and e.deflection_m.shape == (0, 3) for e in light.estimates)
+    assert [e.tip_deflection_m.tolist() for e in light.estimates] == [e.tip_deflection_m.tolist() for e in out_full]
+    sm_full, sm_light = full.smooth(), light.smooth()
+    assert not sm_full[0].smoothed  # no filter state on the empty first frame: its forward estimate
+    assert not sm_light[0].smoothed
+    scale = float(model.objects[0].scale_m)
+    for a, b in zip(sm_full, sm_light, strict=True):
+        assert np.array_equal(a.latent, b.latent, equal_nan=True)
+        assert b.vertices_m.shape == (V, 3)
+        assert np.abs(a.vertices_m - b.vertices_m).max() < 2e-3 * scale
+    assert np.abs(sm_full[-1].deflection_m).max() > 10 * 2e-3 * scale  # the shapes compared do bend
