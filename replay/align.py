@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import queue
+import threading
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -261,16 +263,14 @@ class Prefetch(Iterator[T]):
 
     For the log: decompressing and decoding the next depth images (zstd and numpy release the GIL) overlaps the
     estimation of the current one. Exceptions raised by ``items`` are re-raised here, in the consumer, at the
-    position where they occurred; :meth:`close` (or garbage collection of the consumer's loop) stops the thread.
-    The wrapped iterator is only ever advanced by the thread.
+    position where they occurred; :meth:`close` stops the thread (call it before closing what ``items`` reads:
+    the thread is a daemon, but until then it may still be reading). The wrapped iterator is only ever advanced
+    by the thread.
     """
 
     _DONE = object()
 
     def __init__(self, items: Iterator[T], *, depth: int = 4, name: str = "virdo-est-prefetch") -> None:
-        import queue
-        import threading
-
         if depth < 1:
             raise ValueError(f"prefetch depth must be >= 1, got {depth}")
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=depth)
@@ -290,8 +290,6 @@ class Prefetch(Iterator[T]):
         self._thread.start()
 
     def _put(self, item: Any) -> bool:
-        import queue
-
         while not self._stop.is_set():
             try:
                 self._queue.put(item, timeout=0.1)

@@ -314,8 +314,9 @@ def _check_outputs(log: Path, opts: ReplayOptions) -> None:
 
 
 def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags: dict[str, int],
-                   times: StageTimes) -> FrameResult:
-    """Crop the object cloud and compensate the wrench of one frame, then estimate its shape."""
+                   times: StageTimes, *, poses: bool = True) -> FrameResult:
+    """Crop the object cloud and compensate the wrench of one frame, then estimate its shape (``poses``: look up
+    the object's and the camera's world poses too, which only the Rerun recording shows)."""
 
     def flag(key: str) -> None:
         flags[key] = flags.get(key, 0) + 1
@@ -337,7 +338,7 @@ def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags
     except CalibrationError as exc:  # TF not connected / not yet buffered at this stamp
         note = f"no object cloud: {exc}"
         flag("no_tf")
-    T_world_object, T_world_camera = _world_poses(pre, frame)
+    T_world_object, T_world_camera = _world_poses(pre, frame) if poses else (None, None)
     t1 = time.perf_counter()
     times.crop += t1 - t0
 
@@ -653,10 +654,11 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         bar = _progress(_depth_count(source, selection.depth), opts.progress, "estimating")
         prefetch: Prefetch[Frame] | None = None
         # what each frame's result must keep once the writer has it: shapes for the comparison with the truth and
-        # for writing in process at the end; clouds for the latter and for the smoothed outputs (~80 kB a frame in
-        # all: 1.5 GB per 10 minutes at 30 Hz, against ~2 kB for the report's scalars)
+        # for writing in process at the end (the forward shapes only without smoothing); clouds for the latter and
+        # for the smoothed outputs (peak RSS grew by 64 kB a frame with all of it kept, 16 kB without)
         later = writing and writer is None
         keep_shapes, keep_clouds = truth is not None or later, later or opts.smooth == "rts"
+        keep_forward_shapes = keep_shapes and opts.smooth == "none"
         try:
             t_read = time.perf_counter()
             times.start = t_read - wall0
@@ -672,13 +674,13 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                     break
                 t_got = time.perf_counter()
                 times.read += t_got - t_read
-                results.append(_process_frame(frame, pre, estimator, flags, times))
+                results.append(_process_frame(frame, pre, estimator, flags, times, poses=opts.rrd is not None))
                 if writer is not None and opts.smooth == "none":
                     t_put = time.perf_counter()
                     writer.put(with_depth(frame_output(results[-1], object_frame=object_frame), frame.depth,
                                           camera_matrix(frame)))
                     times.write += time.perf_counter() - t_put  # only the time the estimator waits for it
-                results[-1] = _slimmed(results[-1], shape=keep_shapes and opts.smooth == "none", cloud=keep_clouds)
+                results[-1] = _slimmed(results[-1], shape=keep_forward_shapes, cloud=keep_clouds)
                 bar.update(1)
                 t_read = time.perf_counter()
             if not results:

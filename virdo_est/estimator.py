@@ -256,10 +256,10 @@ class EstimatorConfig:
     shape: ShapeConfig = field(default_factory=ShapeConfig)
     keep_shapes: bool = True
     """Whether the history (``estimates``, the smoother's input) keeps each frame's vertex and deflection arrays
-    (~65 kB a frame for a 1400-vertex mesh: 1 GB per 10 minutes at 30 Hz). False keeps every other field of each
-    estimate, with empty ``vertices_m`` / ``deflection_m``: memory per frame is then ~5 kB, ``step`` still returns
-    the full estimate, and smoothing recomputes every shape (the replay pipeline, which streams the shapes out,
-    runs this way)."""
+    (2 × V × 3 float64: 66 kB a frame for the spatula's 1373 vertices). False keeps every other field of each
+    estimate, with empty ``vertices_m`` / ``deflection_m``; ``step`` still returns the full estimate, and
+    smoothing recomputes every shape. The replay pipeline runs this way (with its own results slimmed too, its
+    peak RSS grew by 16 kB a frame instead of 64 kB)."""
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict of the resolved config (saved next to outputs)."""
@@ -569,8 +569,7 @@ class Estimator:
             return empty, empty, True
         cfg = self.config.shape
         with torch.no_grad():
-            theta_d = self._affine.theta(np.asarray(c).reshape(self.k), np.asarray(force_N).reshape(3),
-                                         self.model.deform_hyper.shapes)
+            theta_d = self._affine.theta(np.asarray(c).reshape(self.k), np.asarray(force_N).reshape(3))
             p = self._nominal_t
             if init is not None and init.shape == self.nominal.shape and np.all(np.isfinite(init)):
                 x = torch.as_tensor(self.info.to_normalised(init))[None]

@@ -480,6 +480,7 @@ class HyperAffine:
     u_std: Tensor  # (3,) float64
     lasts: list[tuple[Tensor, Tensor]]  # each MLP's last layer (weight, bias), float32
     spans: list[tuple[int, int]]  # rows lo:hi of each MLP in the stack
+    shapes: tuple[tuple[int, int], ...]  # the hypo-network's (out, in) layers that the MLPs generate
 
     @classmethod
     def of(cls, model: VirdoModel, obj_idx: int) -> HyperAffine:
@@ -504,19 +505,34 @@ class HyperAffine:
             return cls(
                 int(obj_idx), torch.cat(Ac), torch.cat(Au), torch.cat(b0), model.u_mean.detach().double().clone(),
                 model.u_std.detach().double().clone(), lasts,
-                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)],
+                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)], tuple(model.deform_hyper.shapes),
             )
 
-    def theta(self, c: np.ndarray, force_N: np.ndarray, shapes: Sequence[tuple[int, int]]) -> HypoParams:
+    def theta(self, c: np.ndarray, force_N: np.ndarray) -> HypoParams:
         """θ_d (batch 1, float32) for a contact feature c (k,) and a force (3,) N: the hyper-network's value,
-        one product per MLP instead of its module calls; ``shapes``: the hypo-network's (out, in) layers."""
+        one product per MLP instead of its module calls."""
+        A, b = self.pre_activation(force_N)
         with torch.no_grad():
-            A, b = self.pre_activation(force_N)
-            hidden = torch.relu(torch.addmv(b, A, torch.as_tensor(np.asarray(c, dtype=np.float32))))
-            outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self.spans, self.lasts, strict=True)]
-            weights = tuple(outs[2 * i].reshape(1, o, n) for i, (o, n) in enumerate(shapes))
-            biases = tuple(outs[2 * i + 1].reshape(1, o) for i, (o, _n) in enumerate(shapes))
-            return HypoParams(weights, biases)
+            return self.theta_at(A, b, torch.as_tensor(np.asarray(c, dtype=np.float32)))
+
+    def theta_at(self, A: Tensor, b: Tensor, v: Tensor) -> HypoParams:
+        """θ_d at v for the pre-activation map (A, b) of :meth:`pre_activation` (differentiable in v: the
+        Adam baseline back-propagates through it)."""
+        hidden = torch.relu(torch.addmv(b, A, v))
+        outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self.spans, self.lasts, strict=True)]
+        return HypoParams(*self.pack(outs))
+
+    def pack(
+        self, outs: Sequence[Tensor], *, tangent: bool = False
+    ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+        """The MLPs' flat outputs (weight, bias, weight, … in layer order) as HypoParams tensors (batch 1); with
+        ``tangent``, each output has a leading direction axis that is kept."""
+        weights, biases = [], []
+        lead = (outs[0].shape[0],) if tangent else ()
+        for li, (o, i) in enumerate(self.shapes):
+            weights.append(outs[2 * li].reshape(*lead, 1, o, i))
+            biases.append(outs[2 * li + 1].reshape(*lead, 1, o))
+        return tuple(weights), tuple(biases)
 
     def pre_activation(self, force_N: np.ndarray | None) -> tuple[Tensor, Tensor]:
         """(A, b) float32 with pre = A v + b: v = c for a given force (3,) N, or v = [c ; u_N] (k + 3) when
@@ -599,11 +615,9 @@ class VirdoLatentProblem(LatentProblem):
         aff = affine if affine is not None else HyperAffine.of(model, obj_idx)
         if aff.obj_idx != int(obj_idx):
             raise InferenceError(f"the HyperAffine is for object {aff.obj_idx}, not {obj_idx}")
-        self._lasts = aff.lasts
+        self._aff = aff
         # stacked over the target tensors (one pre-activation product per evaluation); rows lo:hi of target j
         self._A_all, self._b_all = aff.pre_activation(None if estimate_force else u)
-        self._spans = aff.spans
-        self._shapes = model.deform_hyper.shapes
         self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
@@ -616,9 +630,7 @@ class VirdoLatentProblem(LatentProblem):
 
     # -- θ_d(v) and its tangents
     def _theta(self, v: Tensor) -> HypoParams:
-        hidden = torch.relu(torch.addmv(self._b_all, self._A_all, v))
-        outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self._spans, self._lasts, strict=True)]
-        return HypoParams(*self._pack(outs))
+        return self._aff.theta_at(self._A_all, self._b_all, v)
 
     def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:
         outs, touts = [], []
@@ -626,23 +638,13 @@ class VirdoLatentProblem(LatentProblem):
         active = pre > 0
         # (Σ hid, 1 + d): the hidden activation and its d tangents, zero where the ReLU is off
         cols = torch.cat([pre.unsqueeze(1), self._A_all], dim=1).mul_(active.unsqueeze(1))
-        for (lo, hi), (W, bl) in zip(self._spans, self._lasts, strict=True):
+        for (lo, hi), (W, bl) in zip(self._aff.spans, self._aff.lasts, strict=True):
             res = W @ cols[lo:hi]  # (numel, 1 + d)
             outs.append(res[:, 0] + bl)
             touts.append(res[:, 1:].t())  # (d, numel)
-        w, bb = self._pack(outs)
-        dw, db = self._pack(touts, tangent=True)
+        w, bb = self._aff.pack(outs)
+        dw, db = self._aff.pack(touts, tangent=True)
         return HypoParams(w, bb), HypoParams(dw, db)
-
-    def _pack(
-        self, outs: list[Tensor], *, tangent: bool = False
-    ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
-        weights, biases = [], []
-        lead = (outs[0].shape[0],) if tangent else ()
-        for li, (o, i) in enumerate(self._shapes):
-            weights.append(outs[2 * li].reshape(*lead, 1, o, i))
-            biases.append(outs[2 * li + 1].reshape(*lead, 1, o))
-        return tuple(weights), tuple(biases)
 
     def _finish(self, s: Tensor) -> Tensor:
         if self.n_free == 0:

@@ -138,7 +138,7 @@ def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None
     assert np.abs(other_force.evaluate(v[:K]) - shared.evaluate(v)).max() > 1e-3  # its force still counts
     # its θ_d is the hyper-network's, for any force
     for c, u in ((rng.normal(0, 0.5, K), U), (rng.normal(0, 0.5, K), -3 * U)):
-        th = aff.theta(c, u, model.deform_hyper.shapes)
+        th = aff.theta(c, u)
         with torch.no_grad():
             ref = model.deform_params_from_contact(
                 torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(u, dtype=torch.float32)[None], [0]
