@@ -69,10 +69,9 @@ class CropBox:
         lo = self.center_m - self.half_extent_m
         hi = self.center_m + self.half_extent_m
         # one pass per bound on column views: ~8x faster than np.all(np.abs(P - c) <= h, axis=1) on 60k points
-        inside = P[:, 0] >= lo[0]
-        for axis in range(3):
-            if axis:
-                inside &= P[:, axis] >= lo[axis]
+        inside = (P[:, 0] >= lo[0]) & (P[:, 0] <= hi[0])
+        for axis in (1, 2):
+            inside &= P[:, axis] >= lo[axis]
             inside &= P[:, axis] <= hi[axis]
         return inside
 
