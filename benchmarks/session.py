@@ -1,9 +1,10 @@
 """End-to-end replay benchmark: a simulated session replayed with a model, with and without RTS smoothing.
 
 Prints, in one run: end-to-end frames/s and real-time factor, the time split by stage (read, crop, solve, mesh,
-smooth, write: the estimator's wait for the writer process; writer_process: that process's own wall time), the
-accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the normalised frame,
-mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS, and the machine.
+smooth, write: the estimator's wait for the writer process; writer_process: that process's own wall time,
+writer_process_cpu its CPU time), the accuracy against the simulator's ground truth (``cd_mean`` ×10³ in the
+normalised frame, mean and tip deflection errors in mm) for ``--smooth none`` and ``--smooth rts``, the peak RSS,
+and the machine.
 
     python benchmarks/session.py --frames 300 --object spatula --model default [--repeat 3]
 

@@ -273,13 +273,15 @@ def crop_object_cloud(
     out_frame: str | None = None,
     exclude: Sequence[CropBox] = (),
     config: CropConfig | None = None,
+    depth_scale_m: float | None = None,
 ) -> ObjectCloud:
     """Extract the object's points from one depth image.
 
     ``depth`` (H, W) uint16 mm or float m; ``T_camera_box`` maps box-frame points to the camera optical frame
     (from TF, at the image's stamp); ``table`` in the camera frame (or None: no table removal); the result
     is in the box frame, or in another frame if ``T_out_box`` is given (e.g. gripper -> object, from the
-    calibration file's ``[object]``; ``out_frame`` names it).
+    calibration file's ``[object]``; ``out_frame`` names it); ``depth_scale_m``: metres per unit of ``depth``
+    (None: ``config.depth_scale_m``, else by dtype).
     """
     cfg = config or CropConfig()
     frame = out_frame if out_frame is not None else box.frame
@@ -298,7 +300,7 @@ def crop_object_cloud(
     dp = depth_to_points(
         depth,
         intrinsics,
-        depth_scale_m=cfg.depth_scale_m,
+        depth_scale_m=depth_scale_m if depth_scale_m is not None else cfg.depth_scale_m,
         roi=roi,
         min_depth_m=z_near,
         max_depth_m=min(cfg.max_depth_m, float(z_corners.max())),

@@ -5,7 +5,8 @@ object frame in the TF tree) and turns each frame's depth image + wrench into wh
 ``points_m`` (N, 3) in the object frame and ``u`` (3,), the reaction force at the fixture in the object
 frame (``u = -R_object_sensor @ f_contact``, see docs/interfaces.md).
 
-Records are duck-typed (``replay.records``): depth images with ``depth_m``, ``frame_id``, ``header_stamp_ns``;
+Records are duck-typed (``replay.records``): depth images with ``frame_id``, ``header_stamp_ns`` and either the
+recorded ``pixels`` with their ``depth_scale_m`` (metres per unit) or ``depth_m`` (metres);
 wrenches with ``force``, ``torque``, ``frame_id``; TF records for :class:`TFBuffer`.
 """
 
@@ -73,6 +74,7 @@ class SessionPreprocessor:
     notes: list[str] = field(default_factory=list)
     _table_tried: bool = False
     _box: CropBox | None = None
+    _crop_config: CropConfig | None = None
 
     def __post_init__(self) -> None:
         cal = self.calibration
@@ -93,12 +95,28 @@ class SessionPreprocessor:
     # ------------------------------------------------------------------------------------------------------
     @property
     def crop_config(self) -> CropConfig:
-        """The per-frame cloud settings (``[crop]``, with ``[camera].depth_scale_m``)."""
-        base = self.calibration.crop.config if self.calibration.crop is not None else CropConfig()
-        cam = self.calibration.camera
-        if cam is not None and cam.depth_scale_m is not None:
-            base = replace(base, depth_scale_m=cam.depth_scale_m)
-        return base
+        """The per-frame cloud settings (``[crop]``, with ``[camera].depth_scale_m``: metres per unit of the
+        recorded image)."""
+        if self._crop_config is None:
+            base = self.calibration.crop.config if self.calibration.crop is not None else CropConfig()
+            cam = self.calibration.camera
+            if cam is not None and cam.depth_scale_m is not None:
+                base = replace(base, depth_scale_m=cam.depth_scale_m)
+            self._crop_config = base
+        return self._crop_config
+
+    def depth_image(self, depth: Any) -> tuple[Any, float | None]:
+        """The image to back-project and its metres per unit: a record's recorded ``pixels`` with
+        ``[camera].depth_scale_m`` when the calibration gives one, else the record's own ``depth_scale_m`` (its
+        encoding's unit); a record with only ``depth_m`` in metres (scale 1); a bare array in the recorded unit
+        (``[camera].depth_scale_m``, else by dtype)."""
+        given = self.crop_config.depth_scale_m
+        pixels = getattr(depth, "pixels", None)
+        if pixels is not None:
+            return pixels, given if given is not None else getattr(depth, "depth_scale_m", None)
+        if hasattr(depth, "depth_m"):
+            return depth.depth_m, 1.0
+        return depth, given
 
     @property
     def box(self) -> CropBox:
@@ -124,7 +142,8 @@ class SessionPreprocessor:
             return
         self._table_tried = True
         try:
-            pts = depth_to_points(depth, intr, depth_scale_m=self.crop_config.depth_scale_m).points
+            img, scale = self.depth_image(depth)
+            pts = depth_to_points(img, intr, depth_scale_m=scale).points
             plane = estimate_table_plane(
                 pts, frame=camera_frame, voxel_m=self.config.table_voxel_m, seed=self.config.table_seed
             )
@@ -143,9 +162,9 @@ class SessionPreprocessor:
         self, depth: Any, camera_info: Any | Intrinsics, *, stamp_ns: int, camera_frame: str | None = None
     ) -> ObjectCloud:
         """The object's points (N, 3), metres, object frame, of one depth image (``depth`` (H, W) array, or a
-        record with ``depth_m`` / ``frame_id`` / ``header_stamp_ns``); EMPTY status when nothing is in the
-        box."""
-        img = getattr(depth, "depth_m", depth)
+        record: see :meth:`depth_image`); EMPTY status when nothing is in the box. Only the crop box's image
+        region is read (a recorded 16UC1 image is not converted to metres as a whole)."""
+        img, scale = self.depth_image(depth)
         cam_frame = (camera_frame or getattr(depth, "frame_id", "") or "").strip("/")
         intr = camera_info if isinstance(camera_info, Intrinsics) else self.intrinsics(camera_info)
         if not cam_frame:
@@ -156,14 +175,14 @@ class SessionPreprocessor:
         T_cam_box = self.tf.lookup(cam_frame, box.frame, stamp_ns)
         obj = self.config.object_frame
         T_obj_box = self.tf.lookup(obj, box.frame, stamp_ns) if box.frame != obj else None
-        self._ensure_table(img, intr, cam_frame, stamp_ns)
+        self._ensure_table(depth, intr, cam_frame, stamp_ns)
         table = self.table
         if table is not None and table.frame and table.frame != cam_frame:
             table = table.transformed(self.tf.lookup(cam_frame, table.frame, stamp_ns), frame=cam_frame)
         return crop_object_cloud(
             img, intr, T_camera_box=T_cam_box, box=box, table=table, T_out_box=T_obj_box, out_frame=obj,
             exclude=self.calibration.crop.exclude if self.calibration.crop is not None else (),
-            config=self.crop_config,
+            config=self.crop_config, depth_scale_m=scale,
         )  # fmt: skip
 
     def contact_wrench(self, wrench: Any, *, stamp_ns: int) -> ContactWrench:

@@ -710,11 +710,11 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
             bar.close()
 
     outputs: dict[str, str] = {}
-    writer_busy: float | None = None
+    writer_stages: dict[str, float] = {}
     t0 = time.perf_counter()
     if writer is not None:
         outputs.update(writer.finish())
-        writer_busy = writer.busy_s
+        writer_stages = {"writer_process": writer.busy_s, "writer_process_cpu": writer.cpu_s}
     elif writing:
         from replay.writeout import write_outputs
 
@@ -755,7 +755,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         fps=len(results) / wall if wall > 0 else math.inf,
         realtime_factor=duration / wall if wall > 0 else math.inf,
         duration_s=duration,
-        stage_s={**asdict(times), **({"writer_process": writer_busy} if writer_busy is not None else {})},
+        stage_s={**asdict(times), **writer_stages},
         align=align_stats,
         object=obj_name,
         object_frame=object_frame,

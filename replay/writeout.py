@@ -173,7 +173,8 @@ def writer_worker_main() -> int:
 
     Reads from stdin one pickled ``(log, selection, options, object_frame, deflection_scale_m)`` header, then
     the frames' results, then ``"end"`` (or ``"abort"``; end of file counts as abort: the pipeline died);
-    answers on stdout with one pickled ``("ok", outputs, busy_s)`` or ``("error", message, busy_s)``. The pipe is
+    answers on stdout with one pickled ``("ok", outputs, busy_s, cpu_s)`` or ``("error", message, busy_s, cpu_s)``
+(its wall time since the header and the CPU time of the whole process, imports included). The pipe is
     private to the two processes of one replay.
     """
     import pickle
@@ -184,7 +185,7 @@ def writer_worker_main() -> int:
     t0 = time.perf_counter()
 
     def answer(*msg: Any) -> int:
-        pickle.dump((*msg, time.perf_counter() - t0), out)
+        pickle.dump((*msg, time.perf_counter() - t0, time.process_time()), out)
         out.flush()
         return 0
 
@@ -286,6 +287,7 @@ class ConcurrentWriter:
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_pending)
         self._feed_error: BaseException | None = None
         self.busy_s = 0.0
+        self.cpu_s = 0.0
         self._closed = False
         header = (log, selection, WriteOptions.of(options, depth_attached=depth_attached), object_frame,
                   deflection_scale_m)
@@ -324,12 +326,13 @@ class ConcurrentWriter:
         self._feeder.join()
         assert self._proc.stdout is not None
         try:
-            kind, payload, busy = pickle.load(self._proc.stdout)
+            kind, payload, busy, cpu = pickle.load(self._proc.stdout)
         except (EOFError, pickle.UnpicklingError):
             code = self._proc.wait()
             raise ReplayError(f"the writer process stopped without an answer (exit code {code})") from None
         self._proc.wait()
         self.busy_s = float(busy)
+        self.cpu_s = float(cpu)
         if kind != "ok":
             raise ReplayError(f"writing the outputs failed: {payload}")
         return dict(payload)

@@ -43,6 +43,7 @@ from rosbags.typesys.store import Typestore
 
 from replay.errors import LogReadError, ReplayError
 from replay.sinks import FrameOutput, deflection_colors
+from replay.sinks.mcap_copy import ChunkCopyWriter, plan_chunk_copy
 from replay.sinks.rosmsg import build_message, header_dict, time_dict, typestore
 from replay.sources import detect_format
 from replay.sources.base import one_line, wrap_errors
@@ -325,7 +326,10 @@ class McapAnnotator:
     """Copy a log through and add the estimates (see the module docstring for formats and topics).
 
     Use as a context manager; call :meth:`write` once per frame in non-decreasing ``log_time_ns`` order.
-    The output appears at ``output_path`` only when the block exits without an exception.
+    The output appears at ``output_path`` only when the block exits without an exception. An MCAP input with
+    a summary and message indexes has its chunks copied as they are (:mod:`replay.sinks.mcap_copy`: no
+    decompression and recompression; ``chunks_copied`` counts them); any other input is copied message by
+    message (``copied`` counts the messages either way).
 
     ``topic_prefix``: namespace of the added topics; ``compression``: "zstd" | "lz4" | "none" for MCAP chunks
     (a ROS 1 bag uses lz4 for "zstd"/"lz4"); ``deflection_scale_m``: deflection (m) shown red in the mesh
@@ -359,6 +363,7 @@ class McapAnnotator:
         self._prefix = topic_prefix
         self._scale = deflection_scale_m
         self.copied = 0
+        self.chunks_copied = 0
         self.estimates = 0
         self._last_log_time: int | None = None
         self._open = False
@@ -434,6 +439,8 @@ class McapAnnotator:
             self._summary = self._reader.get_summary()
             self._attachments = list(self._reader.iter_attachments()) if self._summary is not None else []
             self._metadata = list(self._reader.iter_metadata()) if self._summary is not None else []
+            # an indexed, chunked input: its chunks are copied as they are (no decompression, no recompression)
+            self._plan = plan_chunk_copy(self._fin, self._summary, path=str(self.input_path))
         self._input_topics = {c.topic for c in self._summary.channels.values()} if self._summary else set()
 
         def messages() -> Iterator[tuple[Any, int, int, int, bytes]]:
@@ -449,6 +456,7 @@ class McapAnnotator:
         self._messages = messages()
 
     def _open_rosbags_input(self) -> None:
+        self._plan = None
         from replay.sources.rosbags_source import RosbagsSource
 
         src = RosbagsSource(self.input_path, fmt=self.fmt, storage=self.storage)
@@ -473,25 +481,31 @@ class McapAnnotator:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         self._fout: IO[bytes] = self._tmp.open("wb")
         self._close_output = self._fout.close
-        self._writer = Writer(self._fout, compression=comp[self.compression])
         fallback = "ros2" if ros_version == 2 else "ros1"
         profile = self._profile if self.fmt == "mcap" else fallback
-        self._writer.start(profile=profile, library="virdo-est")
         self._schema_ids: dict[Any, int] = {}
         self._channel_ids: dict[Any, int] = {}
-        if self.fmt == "mcap":
-            if self._summary is not None:
+        self._writer: Any
+        if self._plan is not None:  # the input's schemas and channels keep their ids: the copied chunks use them
+            self._writer = ChunkCopyWriter(self._fout, self._fin, self._plan, compression=self.compression,
+                                           path=str(self.input_path))
+            self._writer.start(profile=profile, library="virdo-est")
+        else:
+            self._writer = Writer(self._fout, compression=comp[self.compression])
+            self._writer.start(profile=profile, library="virdo-est")
+            if self.fmt == "mcap" and self._summary is not None:
                 for sid in sorted(self._summary.schemas):
                     self._mcap_schema(self._summary.schemas[sid])
                 for cid in sorted(self._summary.channels):
                     self._mcap_channel(self._summary.channels[cid])
+            elif self.fmt != "mcap":
+                for conn in self._anyreader.connections:
+                    self._conn_channel(conn, ros_version)
+        if self.fmt == "mcap":
             for m in self._metadata:
                 self._writer.add_metadata(m.name, dict(m.metadata))
             for a in self._attachments:
                 self._writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        else:
-            for conn in self._anyreader.connections:
-                self._conn_channel(conn, ros_version)
         self._est_channels: dict[str, int] = {}
         enc = "cdr" if ros_version == 2 else "ros1"
         sch_enc = "ros2msg" if ros_version == 2 else "ros1msg"
@@ -583,6 +597,12 @@ class McapAnnotator:
         self.copied += 1
 
     def _copy_until(self, log_time_ns: int | None) -> None:
+        if self._plan is not None:
+            with wrap_errors(self.input_path, "cannot copy chunks"):
+                self._writer.copy_until(log_time_ns)
+            self.copied = self._writer.copied_messages
+            self.chunks_copied = self._writer.copied_chunks
+            return
         while True:
             item = self._pending if self._pending is not None else self._next_input()
             self._pending = None

@@ -283,6 +283,8 @@ def test_concurrent_writer_gives_the_outputs_of_the_sequential_one(sessions: dic
         rep = replay_log(info.log_path, ReplayOptions(model=MODEL, rrd=o["rrd"], mcap=o["mcap"], progress=False,
                                                       max_frames=10, concurrent_write=mode))
         assert ("writer_process" in rep.stage_s) is mode
+        if mode:  # its wall time (from its start) and its CPU time, imports included
+            assert 0 < rep.stage_s["writer_process_cpu"] < rep.wall_s * 1.5
         outs[mode] = o
     a, b = _estimate_messages(outs[True]["mcap"]), _estimate_messages(outs[False]["mcap"])
     assert len(a) > 10

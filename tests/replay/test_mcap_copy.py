@@ -1,0 +1,117 @@
+"""The annotated MCAP copies an indexed input's chunks as they are; other inputs message by message."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import IndexType, Writer
+
+from replay.sources import open_log
+from tests.replay.conftest import DEPTH_TOPIC
+from tests.replay.test_sinks import PREFIX, MakeSession, annotate, check_estimates, raw_by_topic, synthetic_outputs
+
+
+def chunk_bytes(path: Path) -> list[bytes]:
+    """Each chunk record with the message-index records after it, raw, in file order."""
+    data = path.read_bytes()
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return [
+        data[c.chunk_start_offset : c.chunk_start_offset + c.chunk_length + c.message_index_length]
+        for c in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    ]
+
+
+def test_indexed_input_chunks_are_copied_as_they_are(make_session: MakeSession, tmp_path: Path) -> None:
+    s = make_session("mcap_ros2")
+    inp = tmp_path / "small_chunks.mcap"  # chunks of a few frames each, as in a long recording
+    _rewrite(s.path, inp, chunk_size=4096)
+    outputs = synthetic_outputs(s)
+    out = tmp_path / "annotated.mcap"
+    ann = annotate(inp, out, outputs, compression="lz4")
+    src_chunks = chunk_bytes(inp)
+    assert ann.chunks_copied == len(src_chunks) > 1
+    out_chunks = chunk_bytes(out)
+    assert [c for c in out_chunks if c in src_chunks] == src_chunks  # byte for byte, in the input's order
+    assert len(out_chunks) > len(src_chunks)  # the estimates' own chunks
+    # every reader path reads every message: streaming (chunk CRCs checked), seeking in file and in time order
+    with out.open("rb") as f:
+        streamed = [r for r in StreamReader(f, validate_crcs=True).records if type(r).__name__ == "Message"]
+    with out.open("rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        summary = r.get_summary()
+        in_time = [(ch.topic, m.log_time) for _s, ch, m in r.iter_messages()]
+        in_file = [(ch.topic, m.log_time) for _s, ch, m in r.iter_messages(log_time_order=False)]
+    assert summary is not None
+    assert len(streamed) == len(in_time) == len(in_file)
+    assert [t for _, t in in_time] == sorted(t for _, t in in_file)
+    # the statistics count the copied and the new messages
+    st = summary.statistics
+    assert st is not None
+    per_topic: dict[str, int] = {}
+    for topic, _ in in_time:
+        per_topic[topic] = per_topic.get(topic, 0) + 1
+    assert st.message_count == len(in_time) == ann.copied + sum(v for t, v in per_topic.items() if t.startswith(PREFIX))
+    assert {summary.channels[c].topic: n for c, n in st.channel_message_counts.items()} == per_topic
+    assert (st.message_start_time, st.message_end_time) == (in_time[0][1], in_time[-1][1])
+    assert st.chunk_count == len(out_chunks)
+    assert st.channel_count == len(summary.channels)
+    assert st.schema_count == len(summary.schemas)
+    # the same messages as the input's, and the estimates decode with both backends
+    assert {t: v for t, v in raw_by_topic(out).items() if not t.startswith(PREFIX)} == raw_by_topic(s.path)
+    # each frame's estimates follow the input chunk that holds its depth image, not the end of the file
+    with out.open("rb") as f:
+        order = [(ch.topic, m.log_time) for _s, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    est_at = [i for i, (topic, _) in enumerate(order) if topic == f"{PREFIX}/state"]
+    depth_at = [i for i, (topic, _) in enumerate(order) if topic == DEPTH_TOPIC]
+    assert [order[i][1] for i in est_at] == [order[i][1] for i in depth_at] == [o.log_time_ns for o in outputs]
+    assert all(e > d for e, d in zip(est_at, depth_at, strict=True))
+    assert est_at[0] < depth_at[-1]
+    for backend in ("rosbags", "mcap"):
+        with open_log(out, backend=backend) as log:
+            check_estimates(log, outputs)
+
+
+def _rewrite(src: Path, dst: Path, **writer_kw: Any) -> None:
+    """The same messages in an MCAP written with other writer settings (no indexes, no chunks)."""
+    with src.open("rb") as f, dst.open("wb") as g:
+        r = make_reader(f)
+        w = Writer(g, **writer_kw)
+        w.start(profile=r.get_header().profile, library="test")
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        for schema, ch, m in r.iter_messages():
+            if schema is not None and schema.id not in sids:
+                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.id not in cids:
+                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids.get(ch.schema_id, 0),
+                                                 dict(ch.metadata))
+            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+
+
+@pytest.mark.parametrize(
+    "writer_kw",
+    [{"index_types": IndexType.NONE}, {"index_types": IndexType.CHUNK}, {"use_chunking": False}],
+    ids=["no-indexes", "no-message-indexes", "unchunked"],
+)
+def test_other_inputs_are_copied_message_by_message(
+    make_session: MakeSession, tmp_path: Path, writer_kw: dict[str, Any]
+) -> None:
+    s = make_session("mcap_ros2")
+    inp = tmp_path / "rewritten.mcap"
+    _rewrite(s.path, inp, **writer_kw)
+    outputs = synthetic_outputs(s)
+    out = tmp_path / "annotated.mcap"
+    ann = annotate(inp, out, outputs)
+    assert ann.chunks_copied == 0
+    src = raw_by_topic(s.path)
+    assert ann.copied == sum(len(v) for v in src.values())
+    assert {t: v for t, v in raw_by_topic(out).items() if not t.startswith(PREFIX)} == src
+    with open_log(out, backend="mcap") as log:
+        check_estimates(log, outputs)
