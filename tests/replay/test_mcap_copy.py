@@ -10,6 +10,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import IndexType, Writer
 
+from replay.sinks import McapAnnotator
 from replay.sources import open_log
 from tests.replay.conftest import DEPTH_TOPIC
 from tests.replay.test_sinks import PREFIX, MakeSession, annotate, check_estimates, raw_by_topic, synthetic_outputs
@@ -115,3 +116,42 @@ def test_other_inputs_are_copied_message_by_message(
     assert {t: v for t, v in raw_by_topic(out).items() if not t.startswith(PREFIX)} == src
     with open_log(out, backend="mcap") as log:
         check_estimates(log, outputs)
+
+
+# MCAP files written by ROS tooling (rosbag2's C++ writer, nav2 via evo), with their message counts from the
+# fixtures' README
+ROS_MCAP_FIXTURES = {
+    "rosbag2/talker_mcap/talker.mcap": 20,
+    "rosbag2/cdr_test_mcap/cdr_test_0.mcap": 7,
+    "rosbag2/only_topics.mcap": 7,
+    "rosbag2/wbag_split_mcap/wbag_0.mcap": None,
+    "evo_gpl3/nav2_turtlebot.mcap": 8197,
+}
+
+
+@pytest.mark.parametrize("name", sorted(ROS_MCAP_FIXTURES))
+def test_logs_written_by_ros_tooling_are_copied_chunk_for_chunk(
+    shared_fixtures: Path, tmp_path: Path, name: str
+) -> None:
+    src = shared_fixtures / name
+    before = src.read_bytes()
+    out = tmp_path / "annotated.mcap"
+    with McapAnnotator(src, out) as ann:
+        pass
+    assert src.read_bytes() == before
+    assert ann.chunks_copied == len(chunk_bytes(src)) >= 1
+    assert chunk_bytes(out) == chunk_bytes(src)
+
+    def dump(path: Path) -> tuple[Any, ...]:
+        with path.open("rb") as f:
+            r = make_reader(f, validate_crcs=True)
+            msgs = [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data) for _s, ch, m in r.iter_messages()]
+            meta = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
+            return r.get_header().profile, msgs, meta
+
+    profile, msgs, meta = dump(out)
+    assert (profile, msgs, meta) == dump(src)
+    if ROS_MCAP_FIXTURES[name] is not None:
+        assert len(msgs) == ann.copied == ROS_MCAP_FIXTURES[name]
+    with open_log(out, backend="rosbags") as log:  # an independent reader of the copy
+        assert sum(1 for _ in log.raw_messages()) == len(msgs)
