@@ -10,6 +10,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import IndexType, Writer
 
+from replay.errors import LogReadError
 from replay.sinks import McapAnnotator
 from replay.sources import open_log
 from tests.replay.conftest import DEPTH_TOPIC
@@ -155,3 +156,21 @@ def test_logs_written_by_ros_tooling_are_copied_chunk_for_chunk(
         assert len(msgs) == ann.copied == ROS_MCAP_FIXTURES[name]
     with open_log(out, backend="rosbags") as log:  # an independent reader of the copy
         assert sum(1 for _ in log.raw_messages()) == len(msgs)
+
+
+def test_a_chunk_index_that_points_at_no_chunk_is_a_clear_error(make_session: MakeSession, tmp_path: Path) -> None:
+    s = make_session("mcap_ros2")
+    inp = tmp_path / "bad_index.mcap"
+    _rewrite(s.path, inp, chunk_size=4096)
+    with inp.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    second = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[1]
+    data = bytearray(inp.read_bytes())
+    data[second.chunk_start_offset] = 0x05  # that chunk's opcode no longer says "chunk"
+    inp.write_bytes(bytes(data))
+    out = tmp_path / "annotated.mcap"
+    with pytest.raises(LogReadError, match=rf"bad_index.mcap.*offset {second.chunk_start_offset}.*holds no chunk"):
+        annotate(inp, out, synthetic_outputs(s))
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([inp.name, s.path.name])  # no partial output
