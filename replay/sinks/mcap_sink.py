@@ -327,9 +327,9 @@ class McapAnnotator:
 
     Use as a context manager; call :meth:`write` once per frame in non-decreasing ``log_time_ns`` order.
     The output appears at ``output_path`` only when the block exits without an exception. An MCAP input with
-    a summary and message indexes has its chunks copied as they are (:mod:`replay.sinks.mcap_copy`: no
-    decompression and recompression; ``chunks_copied`` counts them); any other input is copied message by
-    message (``copied`` counts the messages either way).
+    a summary and message indexes — a file, or the one uncompressed file of a rosbag2 folder — has its chunks
+    copied as they are (:mod:`replay.sinks.mcap_copy`: no decompression and recompression; ``chunks_copied``
+    counts them); any other input is copied message by message (``copied`` counts the messages either way).
 
     ``topic_prefix``: namespace of the added topics; ``compression``: "zstd" | "lz4" | "none" for MCAP chunks
     (a ROS 1 bag uses lz4 for "zstd"/"lz4"); ``deflection_scale_m``: deflection (m) shown red in the mesh
@@ -410,10 +410,22 @@ class McapAnnotator:
     # ------------------------------------------------------------------ input
     def _start(self) -> None:
         ros_version = 1 if self.output_format != "mcap-ros2" else 2
-        if self.fmt == "mcap":
+        self._mcap_path: Path | None = self.input_path if self.fmt == "mcap" else None
+        self._bag_count: int | None = None  # a rosbag2 folder's message count
+        if self.fmt == "ros2" and self.storage == "mcap":
+            with wrap_errors(self.input_path, "cannot read the rosbag2 folder"):
+                found = _single_mcap_file(self.input_path)
+            if found is not None:
+                self._mcap_path, self._bag_count = found
+        if self._mcap_path is not None:
             self._open_mcap_input()
             ros_version = 1 if self._profile == "ros1" else 2
-        else:
+            copyable = self._plan is not None and self._plan.statistics.message_count == self._bag_count
+            if self._bag_count is not None and not copyable:  # a bag's file whose chunks cannot be copied (or
+                # that holds other messages than the bag lists): the bag through rosbags, message by message
+                self._close_input()
+                self._mcap_path = self._bag_count = None
+        if self._mcap_path is None:
             self._open_rosbags_input()
         self._enc = _Encoder(ros_version, self._prefix, self._scale)
         clash = sorted(set(self._enc.topics) & self._input_topics)
@@ -430,9 +442,11 @@ class McapAnnotator:
     def _open_mcap_input(self) -> None:
         from mcap.reader import make_reader
 
-        self._fin: IO[bytes] = self.input_path.open("rb")
+        assert self._mcap_path is not None
+        path = self._mcap_path
+        self._fin: IO[bytes] = path.open("rb")
         self._close_input = self._fin.close
-        with wrap_errors(self.input_path, "cannot read MCAP"):
+        with wrap_errors(path, "cannot read MCAP"):
             self._reader = make_reader(self._fin, validate_crcs=True)
             header = self._reader.get_header()
             self._profile = header.profile
@@ -440,7 +454,7 @@ class McapAnnotator:
             self._attachments = list(self._reader.iter_attachments()) if self._summary is not None else []
             self._metadata = list(self._reader.iter_metadata()) if self._summary is not None else []
             # an indexed, chunked input: its chunks are copied as they are (no decompression, no recompression)
-            self._plan = plan_chunk_copy(self._fin, self._summary, path=str(self.input_path))
+            self._plan = plan_chunk_copy(self._fin, self._summary, path=str(path))
         self._input_topics = {c.topic for c in self._summary.channels.values()} if self._summary else set()
 
         def messages() -> Iterator[tuple[Any, int, int, int, bytes]]:
@@ -482,7 +496,7 @@ class McapAnnotator:
         self._fout: IO[bytes] = self._tmp.open("wb")
         self._close_output = self._fout.close
         fallback = "ros2" if ros_version == 2 else "ros1"
-        profile = self._profile if self.fmt == "mcap" else fallback
+        profile = self._profile if self._mcap_path is not None else fallback
         self._schema_ids: dict[Any, int] = {}
         self._channel_ids: dict[Any, int] = {}
         self._writer: Any
@@ -493,15 +507,15 @@ class McapAnnotator:
         else:
             self._writer = Writer(self._fout, compression=comp[self.compression])
             self._writer.start(profile=profile, library="virdo-est")
-            if self.fmt == "mcap" and self._summary is not None:
+            if self._mcap_path is not None and self._summary is not None:
                 for sid in sorted(self._summary.schemas):
                     self._mcap_schema(self._summary.schemas[sid])
                 for cid in sorted(self._summary.channels):
                     self._mcap_channel(self._summary.channels[cid])
-            elif self.fmt != "mcap":
+            elif self._mcap_path is None:
                 for conn in self._anyreader.connections:
                     self._conn_channel(conn, ros_version)
-        if self.fmt == "mcap":
+        if self._mcap_path is not None:
             for m in self._metadata:
                 self._writer.add_metadata(m.name, dict(m.metadata))
             for a in self._attachments:
@@ -587,7 +601,7 @@ class McapAnnotator:
         key, log_time, publish_time, sequence, data = item
         if self.output_format == "ros1-bag":
             self._bag.write(self._bag_conns[(id(key.owner), key.id)], log_time, data)
-        elif self.fmt == "mcap":
+        elif self._mcap_path is not None:
             schema, channel = key
             cid = self._mcap_channel(channel, schema)
             self._writer.add_message(cid, log_time, data, publish_time, sequence)
@@ -645,6 +659,21 @@ class McapAnnotator:
             else:
                 self._writer.add_message(self._est_channels[topic], out.log_time_ns, data, out.log_time_ns, 0)
         self.estimates += 1
+
+
+def _single_mcap_file(folder: Path) -> tuple[Path, int] | None:
+    """The MCAP file of a rosbag2 folder that holds one, uncompressed, and the bag's message count (None: several
+    files, or compressed files or messages: those are copied message by message through rosbags). Its chunks can
+    then be copied as they are, with the channels' metadata (QoS profiles) that rosbag2 stored in it."""
+    from rosbags.rosbag2 import Reader
+
+    files = sorted(p for p in folder.iterdir() if p.suffix == ".mcap" and p.is_file())
+    if len(files) != 1:
+        return None
+    with Reader(folder) as bag:
+        if bag.compression_mode:
+            return None
+        return files[0], int(bag.message_count)
 
 
 def default_output_suffix(input_path: str | os.PathLike[str]) -> str:

@@ -174,3 +174,52 @@ def test_a_chunk_index_that_points_at_no_chunk_is_a_clear_error(make_session: Ma
         annotate(inp, out, synthetic_outputs(s))
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([inp.name, s.path.name])  # no partial output
+
+
+@pytest.mark.parametrize("name", ["rosbag2/talker_mcap", "rosbag2/cdr_test_mcap"])
+def test_a_rosbag2_folder_with_one_mcap_file_is_copied_chunk_for_chunk(
+    shared_fixtures: Path, tmp_path: Path, name: str
+) -> None:
+    """Bags recorded by ``ros2 bag record`` (MCAP storage): the folder's file is copied as it is, with the QoS
+    profiles that rosbag2 keeps in its channels' metadata."""
+    folder = shared_fixtures / name
+    [inner] = sorted(folder.glob("*.mcap"))
+    out = tmp_path / "annotated.mcap"
+    with McapAnnotator(folder, out) as ann:
+        pass
+    assert ann.output_format == "mcap-ros2"
+    assert ann.chunks_copied == len(chunk_bytes(inner)) >= 1
+    assert chunk_bytes(out) == chunk_bytes(inner)
+
+    def channels(path: Path) -> dict[str, dict[str, str]]:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        return {c.topic: dict(c.metadata) for c in summary.channels.values() if not c.topic.startswith(PREFIX)}
+
+    assert channels(out) == channels(inner)
+    assert any("offered_qos_profiles" in meta for meta in channels(out).values())
+    assert raw_by_topic(out) == raw_by_topic(folder)
+
+
+def test_a_split_rosbag2_folder_is_copied_message_by_message(shared_fixtures: Path, tmp_path: Path) -> None:
+    folder = shared_fixtures / "rosbag2/wbag_split_mcap"  # five files, each with its own channel ids
+    out = tmp_path / "annotated.mcap"
+    with McapAnnotator(folder, out) as ann:
+        pass
+    assert ann.chunks_copied == 0
+    assert ann.copied == 6074  # the fixtures' README
+    assert raw_by_topic(out) == raw_by_topic(folder)
+
+
+def test_a_simulated_rosbag2_session_keeps_its_chunks(make_session: MakeSession, tmp_path: Path) -> None:
+    s = make_session("ros2_mcap")
+    [inner] = sorted(s.path.glob("*.mcap"))
+    outputs = synthetic_outputs(s)
+    out = tmp_path / "annotated.mcap"
+    ann = annotate(s.path, out, outputs)
+    assert ann.chunks_copied == len(chunk_bytes(inner)) >= 1
+    assert [c for c in chunk_bytes(out) if c in chunk_bytes(inner)] == chunk_bytes(inner)
+    assert {t: v for t, v in raw_by_topic(out).items() if not t.startswith(PREFIX)} == raw_by_topic(s.path)
+    with open_log(out, backend="rosbags") as log:
+        check_estimates(log, outputs)
