@@ -23,8 +23,9 @@ The scene (world frame: z up, metres; the table top is the plane z = 0):
   optical z forward). Depth 640 × 480 at 30 Hz, rendered with open3d raycasting (:mod:`virdo_est.render`)
   with the table and the gripper (whose upper finger occludes part of the handle) in the scene, then
   depth-dependent noise and dropout at grazing angles, edges and speckle. Encoded ``16UC1`` millimetres
-  (0 = invalid) or ``32FC1`` metres (NaN = invalid). A ``sensor_msgs/CameraInfo`` (plumb_bob, D = 0) comes
-  with every image.
+  (0 = invalid) or ``32FC1`` metres (NaN = invalid), as a raw ``sensor_msgs/Image`` or, with
+  ``camera.transport = "compressedDepth"``, as image_transport's ``…/compressedDepth`` ``sensor_msgs/CompressedImage``
+  (PNG; 32FC1 as quantised inverse depth). A ``sensor_msgs/CameraInfo`` (plumb_bob, D = 0) comes with every image.
 * F/T at 500 Hz as ``geometry_msgs/WrenchStamped`` in ``ft_sensor``: the wrench the tool exerts on the
   sensor (docs/interfaces.md), i.e. ``bias + weight + contact + noise`` with the torque about the sensor
   origin; weight = mass × g at the centre of mass (mass = density × volume of the tet mesh; the gripper is
@@ -99,6 +100,7 @@ frame_names                    (7,) str         world, base, flange, ft_sensor, 
 topics                         (T,) str         the topic names written, in the order depth, camera_info,
                                                 wrench, tf, tf_static
 depth_encoding                 () str           ``16UC1`` or ``32FC1``
+depth_transport                () str           ``raw`` or ``compressedDepth``
 seed, mesh_size_m, E_Pa, nu    ()               settings
 =============================  ===============  ===========================================================
 """
@@ -109,6 +111,7 @@ from __future__ import annotations
 import io
 import os
 import shutil
+import struct
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -189,6 +192,11 @@ class CameraConfig:
     """Frame rate, Hz."""
     encoding: Literal["16UC1", "32FC1"] = "16UC1"
     """``16UC1``: uint16 millimetres, 0 = invalid; ``32FC1``: float32 metres, NaN = invalid."""
+    transport: Literal["raw", "compressedDepth"] = "raw"
+    """``raw``: ``sensor_msgs/Image`` on the depth topic; ``compressedDepth``: ``sensor_msgs/CompressedImage`` on
+    ``<depth topic>/compressedDepth`` as ``compressed_depth_image_transport`` publishes it (format
+    ``"<encoding>; compressedDepth png"``; a 12-byte header, then a 16-bit PNG of the millimetres, or for 32FC1 of
+    the inverse depth quantised with its defaults: depth_max 10 m, quantisation 100)."""
     eye_m: tuple[float, float, float] | None = None
     """Optical centre in the world frame, metres; None: framed automatically (see ``view_direction``)."""
     target_m: tuple[float, float, float] | None = None
@@ -380,6 +388,8 @@ class SessionConfig:
             raise ConfigError(f"mesh_size_m must be between 0.5 mm and 50 mm, got {self.mesh_size_m}")
         if self.camera.encoding not in ("16UC1", "32FC1"):
             raise ConfigError(f"camera.encoding must be '16UC1' or '32FC1', got {self.camera.encoding!r}")
+        if self.camera.transport not in ("raw", "compressedDepth"):
+            raise ConfigError(f"camera.transport must be 'raw' or 'compressedDepth', got {self.camera.transport!r}")
         for name, v in (
             ("camera.rate_hz", self.camera.rate_hz),
             ("ft.rate_hz", self.ft.rate_hz),
@@ -837,6 +847,33 @@ def _stamp(ts: Any, t_ns: int) -> Any:
     return ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
 
+def encode_compressed_depth(
+    data: npt.NDArray[Any], encoding: str, *, depth_max_m: float = 10.0, quantisation: float = 100.0
+) -> tuple[str, bytes]:
+    """(format, data) of a ``sensor_msgs/CompressedImage`` as ``compressed_depth_image_transport`` writes it:
+    a header of int32 format and two float32 parameters (A, B), then a 16-bit PNG. 16UC1: the millimetres, values
+    above ``depth_max_m`` set to 0; 32FC1: q = A / depth + B truncated to uint16 with A = quantisation ·
+    (quantisation + 1), B = 1 − A / depth_max_m, and 0 for no depth or beyond ``depth_max_m``."""
+    import cv2
+
+    if encoding == "32FC1":
+        a = np.float32(quantisation * (quantisation + 1.0))
+        b = np.float32(1.0 - a / np.float32(depth_max_m))
+        d = np.asarray(data, dtype=np.float32)
+        valid = np.isfinite(d) & (d < np.float32(depth_max_m)) & (d > 0)
+        q = np.zeros(d.shape, dtype=np.uint16)
+        q[valid] = (a / d[valid] + b).astype(np.uint16)
+        header = struct.pack("<iff", 0, float(a), float(b))
+    else:
+        q = np.asarray(data, dtype=np.uint16).copy()
+        q[q > np.uint16(min(depth_max_m * 1000.0, 65535))] = 0
+        header = struct.pack("<iff", 0, 0.0, 0.0)
+    ok, png = cv2.imencode(".png", q)
+    if not ok:
+        raise RuntimeError("cv2.imencode failed on a depth image")
+    return f"{encoding}; compressedDepth png", header + png.tobytes()
+
+
 class _Messages:
     """Builds rosbags message objects for one typestore (ROS 1 or ROS 2 field names)."""
 
@@ -870,6 +907,7 @@ class _Messages:
             T["geometry_msgs/msg/Transform"],
         )
         self.Quaternion, self.ROI = T["geometry_msgs/msg/Quaternion"], T["sensor_msgs/msg/RegionOfInterest"]
+        self.CompressedImage = T["sensor_msgs/msg/CompressedImage"]
 
     def header(self, key: str, stamp_ns: int, frame_id: str) -> Any:
         if self.ros1:
@@ -891,6 +929,12 @@ class _Messages:
             step=step,
             data=raw.view(np.uint8).reshape(-1),
         )
+
+    def compressed_depth(self, key: str, stamp_ns: int, frame_id: str, data: npt.NDArray[Any], encoding: str) -> Any:
+        """A ``sensor_msgs/CompressedImage`` as ``compressed_depth_image_transport`` publishes a depth image."""
+        fmt, payload = encode_compressed_depth(data, encoding)
+        return self.CompressedImage(header=self.header(key, stamp_ns, frame_id), format=fmt,
+                                    data=np.frombuffer(payload, dtype=np.uint8))
 
     def camera_info(self, key: str, stamp_ns: int, frame_id: str, K: CameraIntrinsics) -> Any:
         k = K.K.reshape(-1)
@@ -1228,7 +1272,9 @@ def simulate_session(
             writer.add_topic(topics.tf_static, "tf2_msgs/msg/TFMessage", latched=True)
             writer.add_topic(topics.tf, "tf2_msgs/msg/TFMessage")
             writer.add_topic(topics.camera_info, "sensor_msgs/msg/CameraInfo")
-            writer.add_topic(topics.depth, "sensor_msgs/msg/Image")
+            compressed = cfg.camera.transport == "compressedDepth"
+            depth_topic = topics.depth + "/compressedDepth" if compressed else topics.depth
+            writer.add_topic(depth_topic, "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image")
             writer.add_topic(topics.wrench, "geometry_msgs/msg/WrenchStamped")
             if rob.extra_topics:
                 writer.add_topic(topics.joint_states, "sensor_msgs/msg/JointState")
@@ -1301,9 +1347,11 @@ def simulate_session(
                     writer.write(pending[2], pending[0], pending[3])
                     pending = next(it, None)
                 stamp = int(frame_stamp[i])
-                writer.write(
-                    topics.depth, log_t, msgs.image("depth", stamp, names.camera_optical, data, cfg.camera.encoding)
-                )
+                if compressed:
+                    depth_msg = msgs.compressed_depth("depth", stamp, names.camera_optical, data, cfg.camera.encoding)
+                else:
+                    depth_msg = msgs.image("depth", stamp, names.camera_optical, data, cfg.camera.encoding)
+                writer.write(depth_topic, log_t, depth_msg)
                 writer.write(topics.camera_info, log_t, msgs.camera_info("info", stamp, names.camera_optical, intr))
                 timings["render"] += t1 - t0
                 timings["noise"] += t2 - t1
@@ -1386,8 +1434,9 @@ def simulate_session(
                     names.camera_optical,
                 ]
             ),
-            "topics": np.array([topics.depth, topics.camera_info, topics.wrench, topics.tf, topics.tf_static]),
+            "topics": np.array([depth_topic, topics.camera_info, topics.wrench, topics.tf, topics.tf_static]),
             "depth_encoding": np.array(cfg.camera.encoding),
+            "depth_transport": np.array(cfg.camera.transport),
             "seed": np.array(cfg.seed, dtype=np.int64),
             "mesh_size_m": np.array(tool.tet_mesh.size_m),
             "E_Pa": np.array(solver.material.E_Pa),

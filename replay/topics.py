@@ -2,8 +2,11 @@
 
 Discovery rules (each choice comes with a one-line reason that ``inspect`` prints):
 
-- depth: the ``sensor_msgs/Image`` topic; among several, the only one whose name contains ``depth``.
-- camera_info: the ``sensor_msgs/CameraInfo`` topic; among several, the one in the depth topic's namespace.
+- depth: the ``sensor_msgs/Image`` topic, or an image_transport ``…/compressedDepth`` topic
+  (``sensor_msgs/CompressedImage``) when its raw image was not recorded beside it; among several, the only one
+  whose name contains ``depth``.
+- camera_info: the ``sensor_msgs/CameraInfo`` topic; among several, the one in the depth image's namespace
+  (``/camera/depth`` for ``/camera/depth/image_rect_raw`` and ``/camera/depth/image_rect_raw/compressedDepth``).
 - wrench: the ``geometry_msgs/WrenchStamped`` topic (else a header-less ``geometry_msgs/Wrench`` one).
 - tf: every ``tf2_msgs/TFMessage`` / legacy ``tf/tfMessage`` topic, ``/tf_static`` first.
 
@@ -31,10 +34,19 @@ from typing import Any
 
 from replay.errors import TopicError
 from replay.sources.base import LogSource, TopicInfo
-from replay.sources.decode import CAMERA_INFO_TYPES, DEPTH_TYPES, TF_TYPES, WRENCH_STAMPED, WRENCH_TYPES
+from replay.sources.decode import CAMERA_INFO_TYPES, DEPTH_TYPES, IMAGE, TF_TYPES, WRENCH_STAMPED, WRENCH_TYPES
 
 ROLES = ("depth", "camera_info", "wrench", "tf")
 ESTIMATE_PREFIX = "/virdo_est/"
+_COMPRESSED_DEPTH = "/compressedDepth"
+
+
+def _image_base(topic: str) -> str:
+    """The raw image topic of an image_transport sub-topic (``…/image_rect_raw/compressedDepth`` ->
+    ``…/image_rect_raw``); any other topic as it is."""
+    return topic.removesuffix(_COMPRESSED_DEPTH) if topic.endswith(_COMPRESSED_DEPTH) else topic
+
+
 _ROLE_TYPES: dict[str, tuple[str, ...]] = {
     "depth": DEPTH_TYPES,
     "camera_info": CAMERA_INFO_TYPES,
@@ -174,7 +186,13 @@ def discover(
     notes: list[str] = []
 
     def of(role: str) -> list[TopicInfo]:
-        return [t for t in topics if t.type in _ROLE_TYPES[role] and not t.name.startswith(ESTIMATE_PREFIX)]
+        found = [t for t in topics if t.type in _ROLE_TYPES[role] and not t.name.startswith(ESTIMATE_PREFIX)]
+        if role != "depth":
+            return found
+        raw = {t.name for t in found if t.type == IMAGE}
+        # compressed images: only image_transport's compressedDepth ones, and not beside their raw image
+        return [t for t in found if t.type == IMAGE
+                or (t.name.endswith(_COMPRESSED_DEPTH) and _image_base(t.name) not in raw)]
 
     # depth
     if ov.depth is not None:
@@ -183,9 +201,13 @@ def discover(
     else:
         cands = of("depth")
         if not cands:
-            raise TopicError(f"{where}: no depth topic (no sensor_msgs/Image topic; the log has {len(topics)} topics)")
+            raise TopicError(
+                f"{where}: no depth topic (no sensor_msgs/Image or …/compressedDepth topic; the log has "
+                f"{len(topics)} topics)"
+            )
         if len(cands) == 1:
-            depth, reasons["depth"] = cands[0].name, "the only sensor_msgs/Image topic"
+            kind = "sensor_msgs/Image" if cands[0].type == IMAGE else "compressedDepth image"
+            depth, reasons["depth"] = cands[0].name, f"the only {kind} topic"
         else:
             named = [t for t in cands if "depth" in t.name.lower()]
             if len(named) != 1:
@@ -202,7 +224,7 @@ def discover(
         reasons["camera_info"] = "given by override"
     else:
         cands = of("camera_info")
-        ns = str(PurePosixPath(depth).parent)
+        ns = str(PurePosixPath(_image_base(depth)).parent)
         if not cands:
             camera_info = None
             reasons["camera_info"] = "none in the log: intrinsics must come from the calibration file"

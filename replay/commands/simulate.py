@@ -38,6 +38,7 @@ def build_config(
     mesh_size: float | None,
     overwrite: bool,
     ft_calibration_poses: int = 0,
+    depth_transport: str = "raw",
 ) -> SessionConfig:
     """The :class:`SessionConfig` the command line describes (defaults elsewhere)."""
     base = SessionConfig()
@@ -48,7 +49,8 @@ def build_config(
         frames=frames,
         seed=seed,
         overwrite=overwrite,
-        camera=replace(base.camera, encoding=cast("Literal['16UC1', '32FC1']", depth_encoding)),
+        camera=replace(base.camera, encoding=cast("Literal['16UC1', '32FC1']", depth_encoding),
+                       transport=cast("Literal['raw', 'compressedDepth']", depth_transport)),
         robustness=replace(
             base.robustness, drop_depth_fraction=drop_depth, jitter_ms=jitter_ms, extra_topics=extra_topics
         ),
@@ -79,6 +81,13 @@ def build_config(
     default="16UC1",
     show_default=True,
     help="16UC1 millimetres or 32FC1 metres.",
+)
+@click.option(
+    "--depth-transport",
+    type=click.Choice(["raw", "compressedDepth"]),
+    default="raw",
+    show_default=True,
+    help="raw sensor_msgs/Image, or image_transport's <depth topic>/compressedDepth (PNG).",
 )
 @click.option(
     "--drop-depth",
@@ -119,6 +128,7 @@ def command(
     frames: int,
     seed: int,
     depth_encoding: str,
+    depth_transport: str,
     drop_depth: float,
     jitter_ms: float,
     extra_topics: bool,
@@ -134,6 +144,7 @@ def command(
         frames=frames,
         seed=seed,
         depth_encoding=depth_encoding,
+        depth_transport=depth_transport,
         drop_depth=drop_depth,
         jitter_ms=jitter_ms,
         extra_topics=extra_topics,

@@ -23,6 +23,7 @@ from replay.records import (
 )
 
 IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
 WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
@@ -31,7 +32,7 @@ TF2 = "tf2_msgs/msg/TFMessage"
 TF1 = "tf/msg/tfMessage"
 
 #: Message types :func:`to_records` decodes, by role.
-DEPTH_TYPES = (IMAGE,)
+DEPTH_TYPES = (IMAGE, COMPRESSED_IMAGE)
 CAMERA_INFO_TYPES = (CAMERA_INFO,)
 CLOUD_TYPES = (POINT_CLOUD2,)
 WRENCH_TYPES = (WRENCH_STAMPED, WRENCH)
@@ -77,6 +78,65 @@ def _bytes(data: Any) -> np.ndarray:
 def _f64(values: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
     arr = np.array(values, dtype=np.float64)
     return arr.reshape(shape) if shape is not None else arr
+
+
+_COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")  # compressed_depth_image_transport's ConfigHeader
+
+
+def decode_compressed_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
+    """A ``sensor_msgs/CompressedImage`` from ``compressed_depth_image_transport`` (the ``…/compressedDepth``
+    topics; format ``"16UC1; compressedDepth png"``, ``"32FC1; compressedDepth png"`` or, from older versions,
+    ``"16UC1; compressedDepth"``) -> :class:`DepthImage`, lossless for 16UC1.
+
+    The data is a 12-byte header (format, two float32 quantisation parameters A, B) and a 16-bit PNG: the
+    millimetres themselves for 16UC1; for 32FC1 a quantised inverse depth q, depth = A / (q − B) metres, 0 = no
+    depth (NaN). RVL-coded images and colour ``…/compressed`` images are refused with the reason."""
+    import cv2
+
+    fmt = str(msg.format)
+    enc, _, rest = fmt.partition(";")
+    enc, rest = enc.strip(), rest.strip()
+    if not rest.startswith("compressedDepth"):
+        raise LogReadError(
+            f"topic {topic}: CompressedImage with format {fmt!r} is not a compressedDepth depth image (a colour "
+            "image?); give the depth topic with --depth-topic"
+        )
+    method = rest.removeprefix("compressedDepth").strip() or "png"
+    if method != "png":
+        raise LogReadError(
+            f"topic {topic}: compressedDepth {method!r} images are not supported (png is): record the raw Image "
+            "topic or compressedDepth with png"
+        )
+    if enc not in ("16UC1", "mono16", "32FC1"):
+        raise LogReadError(f"topic {topic}: compressedDepth encoding {enc!r} is not 16UC1, mono16 or 32FC1")
+    buf = _bytes(msg.data)
+    head = _COMPRESSED_DEPTH_HEADER.size
+    if buf.size <= head:
+        raise LogReadError(f"topic {topic}: compressedDepth data of {buf.size} bytes holds no image")
+    _, quant_a, quant_b = _COMPRESSED_DEPTH_HEADER.unpack_from(buf.tobytes()[:head])
+    img = cv2.imdecode(np.ascontiguousarray(buf[head:]), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2 or img.dtype != np.uint16:
+        got = "nothing" if img is None else f"a {img.dtype} image of shape {img.shape}"
+        raise LogReadError(f"topic {topic}: the compressedDepth PNG decodes to {got}, not a 16-bit depth image")
+    pixels: np.ndarray
+    if enc == "32FC1":
+        q = img.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.float32(quant_a) / (q - np.float32(quant_b))
+        pixels = np.where(img > 0, depth, np.float32(np.nan)).astype(np.float32)
+        scale = 1.0
+    else:
+        pixels, scale = img, 0.001
+    pixels.flags.writeable = False
+    return DepthImage(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        pixels=pixels,
+        encoding=enc,
+        depth_scale_m=scale,
+    )
 
 
 def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
@@ -285,6 +345,8 @@ def to_records(msg: Any, msgtype: str, *, topic: str, log_time_ns: int) -> list[
             return [decode_wrench(msg, msgtype, topic=topic, log_time_ns=log_time_ns)]
         if msgtype == IMAGE:
             return [decode_depth(msg, topic=topic, log_time_ns=log_time_ns)]
+        if msgtype == COMPRESSED_IMAGE:
+            return [decode_compressed_depth(msg, topic=topic, log_time_ns=log_time_ns)]
         if msgtype == CAMERA_INFO:
             return [decode_camera_info(msg, topic=topic, log_time_ns=log_time_ns)]
         if msgtype in TF_TYPES:

@@ -110,3 +110,26 @@ def _write(d: Path, name: str, text: str) -> Path:
     p = d / name
     p.write_text(text)
     return p
+
+
+CI = "sensor_msgs/msg/CompressedImage"
+
+
+def test_compressed_depth_topics() -> None:
+    """image_transport's ``…/compressedDepth`` is a depth topic unless its raw image was recorded beside it;
+    colour ``…/compressed`` images never are; the CameraInfo is found in the raw image's namespace."""
+    only_compressed = topics(
+        ("/camera/color/image_raw/compressed", CI),
+        ("/camera/color/camera_info", INFO),
+        ("/camera/depth/image_rect_raw/compressedDepth", CI),
+        ("/camera/depth/camera_info", INFO),
+        ("/ft/wrench", WS),
+    )
+    sel = discover(only_compressed)
+    assert sel.depth == "/camera/depth/image_rect_raw/compressedDepth"
+    assert sel.reasons["depth"] == "the only compressedDepth image topic"
+    assert sel.camera_info == "/camera/depth/camera_info"
+    both = [*REALSENSE, *topics(("/camera/depth/image_rect_raw/compressedDepth", CI))]
+    assert discover(both).depth == "/camera/depth/image_rect_raw"  # the raw image: nothing to decompress
+    with pytest.raises(TopicError, match="no depth topic"):
+        discover(topics(("/camera/color/image_raw/compressed", CI), ("/ft/wrench", WS)))

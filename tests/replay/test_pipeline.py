@@ -63,6 +63,10 @@ def sessions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SessionInfo]
             robustness=RobustnessConfig(drop_depth_fraction=0.05, jitter_ms=2.0, extra_topics=True),
         ),
     )
+    # the mcap session again, its depth as image_transport's compressedDepth (PNG: lossless for 16UC1)
+    out["compressed"] = simulate_session(
+        root / "run_compressed", config=_cfg(format="mcap", camera=CameraConfig(transport="compressedDepth"))
+    )
     return out
 
 
@@ -189,6 +193,21 @@ def test_reencoded_session_agrees_with_the_original(replays: dict[str, Any], ses
     tip_r = reenc.accuracy["tip_deflection_err_m_mean"]
     assert abs(tip_r - tip_o) < 2e-3 + 0.3 * tip_o
     assert reenc.accuracy["cd_mean"] < 2.0 * orig.accuracy["cd_mean"] + 2e-4
+
+
+def test_compressed_depth_session_gives_the_same_estimates(replays: dict[str, Any]) -> None:
+    """The same session with its depth recorded as ``…/compressedDepth`` PNG instead of raw 16UC1: lossless, so the
+    replay finds the topic and its CameraInfo by itself and writes the same estimates, byte for byte."""
+    raw, raw_outs, _, _ = replays["mcap"]
+    comp, comp_outs, before, after = replays["compressed"]
+    assert before == after
+    assert comp.topics["depth"] == "/camera/depth/image_rect_raw/compressedDepth"
+    assert comp.topics["camera_info"] == raw.topics["camera_info"]
+    assert comp.frames == raw.frames
+    assert comp.accuracy == raw.accuracy
+    est = _estimate_messages(comp_outs["mcap"])
+    assert len(est) >= 3 * comp.frames
+    assert est == _estimate_messages(raw_outs["mcap"])
 
 
 def test_interrupted_replay_leaves_no_output(sessions: dict[str, SessionInfo], tmp_path: Path,

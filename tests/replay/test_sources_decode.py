@@ -10,6 +10,7 @@ import pytest
 from replay.errors import LogReadError
 from replay.sources.decode import (
     decode_camera_info,
+    decode_compressed_depth,
     decode_depth,
     decode_point_cloud,
     normalize_type,
@@ -195,3 +196,60 @@ def test_fast_wrench_decoder_agrees_with_rosbags(ros_version: int) -> None:
         # anything but the exact layout is left to the generic decoder
         assert fast_wrench_stamped(raw[:-1], ros2=ros_version == 2, topic="/w", log_time_ns=5) is None
         assert fast_wrench_stamped(raw + b"\0" * 8, ros2=ros_version == 2, topic="/w", log_time_ns=5) is None
+
+
+def compressed_depth(png_input: np.ndarray, fmt: str, a: float = 0.0, b: float = 0.0) -> Ns:
+    """A CompressedImage as compressed_depth_image_transport publishes it: int32 format, float32 A, B, then PNG."""
+    import struct
+
+    import cv2
+
+    ok, png = cv2.imencode(".png", png_input)
+    assert ok
+    return Ns(header=HDR, format=fmt, data=struct.pack("<iff", 0, a, b) + png.tobytes())
+
+
+@pytest.mark.parametrize("fmt", ["16UC1; compressedDepth png", "16UC1; compressedDepth"])
+def test_compressed_depth_16uc1_is_lossless(fmt: str) -> None:
+    rng = np.random.default_rng(0)
+    mm = rng.integers(0, 4000, size=(48, 64)).astype(np.uint16)
+    mm[:5] = 0  # no depth
+    rec = to_records(compressed_depth(mm, fmt), "sensor_msgs/msg/CompressedImage", topic="/d/compressedDepth",
+                     log_time_ns=3)[0]
+    np.testing.assert_array_equal(rec.pixels, mm)
+    assert rec.depth_scale_m == 0.001
+    assert rec.encoding == "16UC1"
+    assert not rec.pixels.flags.writeable
+    assert (rec.frame_id, rec.header_stamp_ns, rec.log_time_ns) == ("cam", 12 * 10**9 + 345, 3)
+
+
+def test_compressed_depth_32fc1_inverse_depth() -> None:
+    """32FC1: the PNG holds q = A / depth + B (truncated), 0 = no depth; decoded depth = A / (q − B)."""
+    depth = np.array([[0.35, 0.6], [1.5, np.nan]], dtype=np.float32)
+    a = 100.0 * 101.0  # image_transport's defaults: quantisation 100, depth_max 10 m
+    b = 1.0 - a / 10.0
+    q = np.zeros(depth.shape, dtype=np.uint16)
+    ok = np.isfinite(depth)
+    q[ok] = (a / depth[ok] + b).astype(np.uint16)
+    rec = decode_compressed_depth(compressed_depth(q, "32FC1; compressedDepth png", a, b), topic="/d",
+                                  log_time_ns=0)
+    assert rec.depth_scale_m == 1.0
+    assert rec.pixels.dtype == np.float32
+    assert np.isnan(rec.pixels[1, 1])
+    # one quantisation step is depth² / A: 0.2 mm at 1.5 m
+    np.testing.assert_allclose(rec.pixels[ok], depth[ok], atol=float(np.nanmax(depth) ** 2 / a) + 1e-6)
+
+
+def test_compressed_depth_that_cannot_be_read_says_why() -> None:
+    mm = np.ones((4, 4), dtype=np.uint16)
+    with pytest.raises(LogReadError, match=r"topic /d: compressedDepth 'rvl' images are not supported"):
+        decode_compressed_depth(compressed_depth(mm, "16UC1; compressedDepth rvl"), topic="/d", log_time_ns=0)
+    with pytest.raises(LogReadError, match=r"topic /d: CompressedImage with format 'jpeg' is not a compressedDepth"):
+        decode_compressed_depth(Ns(header=HDR, format="jpeg", data=b"\xff\xd8"), topic="/d", log_time_ns=0)
+    bad = compressed_depth(mm, "16UC1; compressedDepth png")
+    bad.data = bad.data[:20]  # a cut-off PNG
+    with pytest.raises(LogReadError, match=r"topic /d: the compressedDepth PNG decodes to nothing"):
+        decode_compressed_depth(bad, topic="/d", log_time_ns=0)
+    rgb = np.zeros((4, 4, 3), dtype=np.uint8)
+    with pytest.raises(LogReadError, match=r"decodes to a uint8 image of shape \(4, 4, 3\)"):
+        decode_compressed_depth(compressed_depth(rgb, "16UC1; compressedDepth png"), topic="/d", log_time_ns=0)
