@@ -420,6 +420,7 @@ class McapAnnotator:
         if self._mcap_path is not None:
             self._open_mcap_input()
             ros_version = 1 if self._profile == "ros1" else 2
+            self.output_format = "mcap-ros1" if ros_version == 1 else "mcap-ros2"  # the input's profile
             copyable = self._plan is not None and self._plan.statistics.message_count == self._bag_count
             if self._bag_count is not None and not copyable:  # a bag's file whose chunks cannot be copied (or
                 # that holds other messages than the bag lists): the bag through rosbags, message by message

@@ -223,3 +223,29 @@ def test_a_simulated_rosbag2_session_keeps_its_chunks(make_session: MakeSession,
     assert {t: v for t, v in raw_by_topic(out).items() if not t.startswith(PREFIX)} == raw_by_topic(s.path)
     with open_log(out, backend="rosbags") as log:
         check_estimates(log, outputs)
+
+
+def test_a_ros1_profile_mcap_is_copied_chunk_for_chunk_with_ros1_estimates(
+    make_session: MakeSession, tmp_path: Path
+) -> None:
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    s = make_session("ros1")
+    outputs = synthetic_outputs(s)
+    once = tmp_path / "once.mcap"  # a ros1-profile MCAP, as `mcap convert` makes of a bag
+    assert annotate(s.path, once, outputs).output_format == "mcap-ros1"
+    twice = tmp_path / "twice.mcap"
+    ann = annotate(once, twice, outputs, topic_prefix="/again")
+    assert ann.output_format == "mcap-ros1"
+    assert ann.chunks_copied == len(chunk_bytes(once)) >= 1
+    assert [c for c in chunk_bytes(twice) if c in chunk_bytes(once)] == chunk_bytes(once)
+    states = []
+    with twice.open("rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        assert r.get_header().profile == "ros1"
+        for schema, ch, m in r.iter_messages(topics=["/again/state"]):
+            assert (ch.message_encoding, schema.encoding) == ("ros1", "ros1msg")
+            ts = get_typestore(Stores.EMPTY)
+            ts.register(get_types_from_msg(schema.data.decode(), "virdo_est_msgs/msg/LatentState"))
+            states.append(ts.deserialize_ros1(m.data, "virdo_est_msgs/msg/LatentState"))
+    assert [st.frame_index for st in states] == [o.index for o in outputs]
