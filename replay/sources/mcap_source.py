@@ -142,10 +142,12 @@ class McapSource(LogSource):
                 found = self._factory.decoder_for(channel.message_encoding, schema)
             except Exception as exc:  # the parser raises several unrelated types
                 raise LogReadError(f"{what}: cannot parse schema {schema.name!r}: {one_line(exc)}") from exc
+        if found is None and channel.message_encoding == "ros1" and schema.encoding == "ros1msg":
+            found = _ros1_decoder(schema, what)
         if found is None:
             raise LogReadError(
                 f"{what}: cannot decode message encoding {channel.message_encoding!r} with schema encoding "
-                f"{schema.encoding!r} (only ROS 2 CDR with ros2msg schemas)"
+                f"{schema.encoding!r} (only ROS 2 CDR with ros2msg schemas and ROS 1 with ros1msg schemas)"
             )
         self._decoders[channel_id] = found
         return found
@@ -164,3 +166,21 @@ class McapSource(LogSource):
                 f"{self.path}: topic {raw.topic}: cannot decode {raw.msgtype} at log time {raw.log_time_ns}: "
                 f"{one_line(exc)}"
             ) from exc
+
+
+def _ros1_decoder(schema: Any, what: str) -> Callable[[bytes], Any]:
+    """A decoder for a ``ros1``-profile channel (``mcap convert`` of a ROS 1 bag, or our annotated log of one):
+    rosbags' ROS 1 deserializer for the type defined by the schema's embedded ``ros1msg`` text."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    name = normalize_type(schema.name)
+    try:
+        ts = get_typestore(Stores.EMPTY)
+        ts.register(get_types_from_msg(bytes(schema.data).decode(), name))
+    except Exception as exc:  # the parser raises several unrelated types
+        raise LogReadError(f"{what}: cannot parse schema {schema.name!r}: {one_line(exc)}") from exc
+
+    def decode(data: bytes) -> Any:
+        return ts.deserialize_ros1(data, name)
+
+    return decode

@@ -210,6 +210,25 @@ def test_compressed_depth_session_gives_the_same_estimates(replays: dict[str, An
     assert est == _estimate_messages(raw_outs["mcap"])
 
 
+def test_ros1_profile_mcap_replays_like_its_bag(replays: dict[str, Any], sessions: dict[str, SessionInfo],
+                                                tmp_path: Path) -> None:
+    """A ROS 1 session as a ros1-profile MCAP (what ``mcap convert`` makes of a bag; here the annotated log's copy of
+    it): read with the mcap backend's ROS 1 decoding, the replay's accuracy is the bag's."""
+    from replay.sinks import McapAnnotator
+
+    bag_report = replays["ros1"][0]
+    info = sessions["ros1"]
+    ros1_mcap = tmp_path / "session_ros1.mcap"
+    with McapAnnotator(info.log_path, ros1_mcap) as ann:
+        pass
+    assert ann.output_format == "mcap-ros1"
+    report = replay_log(ros1_mcap, ReplayOptions(model=MODEL, truth=info.truth_path, object_name=OBJECT,
+                                                 progress=False))
+    assert report.frames == bag_report.frames
+    assert report.topics["depth"] == bag_report.topics["depth"]
+    assert report.accuracy == bag_report.accuracy
+
+
 def test_interrupted_replay_leaves_no_output(sessions: dict[str, SessionInfo], tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     import replay.writeout as writeout
