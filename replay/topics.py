@@ -44,7 +44,7 @@ _COMPRESSED_DEPTH = "/compressedDepth"
 def _image_base(topic: str) -> str:
     """The raw image topic of an image_transport sub-topic (``…/image_rect_raw/compressedDepth`` ->
     ``…/image_rect_raw``); any other topic as it is."""
-    return topic.removesuffix(_COMPRESSED_DEPTH) if topic.endswith(_COMPRESSED_DEPTH) else topic
+    return topic.removesuffix(_COMPRESSED_DEPTH)
 
 
 _ROLE_TYPES: dict[str, tuple[str, ...]] = {

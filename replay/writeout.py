@@ -173,9 +173,9 @@ def writer_worker_main() -> int:
 
     Reads from stdin one pickled ``(log, selection, options, object_frame, deflection_scale_m)`` header, then
     the frames' results, then ``"end"`` (or ``"abort"``; end of file counts as abort: the pipeline died);
-    answers on stdout with one pickled ``("ok", outputs, busy_s, cpu_s)`` or ``("error", message, busy_s, cpu_s)``
-(its wall time since the header and the CPU time of the whole process, imports included). The pipe is
-    private to the two processes of one replay.
+    answers on stdout with one pickled ``("ok", outputs, busy_s, cpu_s)`` or ``("error", message, busy_s,
+    cpu_s)`` (its wall time since the header and the CPU time of the whole process, imports included). The pipe
+    is private to the two processes of one replay.
     """
     import pickle
     import sys

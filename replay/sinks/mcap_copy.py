@@ -150,9 +150,10 @@ class ChunkCopyWriter:
     """Writes the annotated MCAP to ``out`` (an open binary file, at position 0): the ``plan``'s chunks read from
     ``source`` (the input, open for reading), and new schemas, channels and messages.
 
-    Call :meth:`start`, then :meth:`register_schema` / :meth:`register_channel` for the new topics (before any
-    chunk is copied), then, in log-time order, :meth:`copy_until` and :meth:`add_message`; then :meth:`finish`.
-    ``compression`` ("zstd" | "lz4" | "none") is that of the new chunks; copied chunks keep theirs.
+    Call :meth:`start`, then :meth:`register_schema` / :meth:`register_channel` for the new topics (schema and
+    channel records may stand anywhere before their messages), then, in log-time order, :meth:`copy_until` and
+    :meth:`add_message`; then :meth:`finish`. ``compression`` ("zstd" | "lz4" | "none") is that of the new
+    chunks; copied chunks keep theirs.
     """
 
     def __init__(
@@ -177,10 +178,7 @@ class ChunkCopyWriter:
         self._n_new = 0
         self._new_start: int | None = None
         self._new_end = 0
-        self._n_attachments = 0
-        self._n_metadata = 0
         self._open = _OpenChunk()
-        self._started_data = False
         self.copied_messages = 0
         self.copied_chunks = 0
 
@@ -203,7 +201,6 @@ class ChunkCopyWriter:
 
     def register_schema(self, name: str, encoding: str, data: bytes) -> int:
         """A new schema's id (after the input's)."""
-        self._before_data("register_schema")
         sid = max(self._schemas, default=0) + 1
         self._schemas[sid] = Schema(id=sid, data=data, encoding=encoding, name=name)
         self._write(self._schemas[sid])
@@ -211,7 +208,6 @@ class ChunkCopyWriter:
 
     def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
         """A new channel's id (after the input's)."""
-        self._before_data("register_channel")
         cid = max(self._channels, default=0) + 1
         self._channels[cid] = Channel(id=cid, topic=topic, message_encoding=message_encoding, schema_id=schema_id,
                                       metadata=dict(metadata))
@@ -221,7 +217,6 @@ class ChunkCopyWriter:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         at = self._write(Metadata(name=name, metadata=dict(data)))
         self._metadata_indexes.append(MetadataIndex(offset=at, length=self._out.tell() - at, name=name))
-        self._n_metadata += 1
 
     def add_attachment(self, create_time: int, log_time: int, name: str, media_type: str, data: bytes) -> None:
         at = self._write(Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type,
@@ -230,11 +225,6 @@ class ChunkCopyWriter:
             offset=at, length=self._out.tell() - at, create_time=create_time, log_time=log_time,
             data_size=len(data), name=name, media_type=media_type,
         ))  # fmt: skip
-        self._n_attachments += 1
-
-    def _before_data(self, what: str) -> None:
-        if self._started_data:
-            raise ReplayError(f"ChunkCopyWriter.{what}: called after the first chunk was written")
 
     # ------------------------------------------------------------------ chunks
     def copy_until(self, log_time_ns: int | None) -> None:
@@ -250,7 +240,6 @@ class ChunkCopyWriter:
             self._next_chunk += 1
 
     def _copy(self, c: CopiedChunk) -> None:
-        self._started_data = True
         ci = c.index
         self._src.seek(ci.chunk_start_offset)
         raw = self._src.read(ci.chunk_length)
@@ -302,7 +291,6 @@ class ChunkCopyWriter:
         oc = self._open
         if oc.n == 0:
             return
-        self._started_data = True
         data = oc.records.end()
         packed = _compress(data, self._compression)
         at = self._write(Chunk(compression=self._compression, data=packed, message_start_time=oc.start,
@@ -335,8 +323,8 @@ class ChunkCopyWriter:
             message_count=stats_in.message_count + self._n_new,
             schema_count=len(self._schemas),
             channel_count=len(self._channels),
-            attachment_count=self._n_attachments,
-            metadata_count=self._n_metadata,
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
             chunk_count=len(self._chunk_indexes),
             message_start_time=min(starts, default=0),
             message_end_time=max(stats_in.message_end_time if stats_in.message_count else 0, self._new_end),

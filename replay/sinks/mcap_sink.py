@@ -503,7 +503,7 @@ class McapAnnotator:
         self._writer: Any
         if self._plan is not None:  # the input's schemas and channels keep their ids: the copied chunks use them
             self._writer = ChunkCopyWriter(self._fout, self._fin, self._plan, compression=self.compression,
-                                           path=str(self.input_path))
+                                           path=str(self._mcap_path))
             self._writer.start(profile=profile, library="virdo-est")
         else:
             self._writer = Writer(self._fout, compression=comp[self.compression])
@@ -613,7 +613,7 @@ class McapAnnotator:
 
     def _copy_until(self, log_time_ns: int | None) -> None:
         if self._plan is not None:
-            with wrap_errors(self.input_path, "cannot copy chunks"):
+            with wrap_errors(self._mcap_path or self.input_path, "cannot copy chunks"):
                 self._writer.copy_until(log_time_ns)
             self.copied = self._writer.copied_messages
             self.chunks_copied = self._writer.copied_chunks

@@ -80,6 +80,21 @@ def _f64(values: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
     return arr.reshape(shape) if shape is not None else arr
 
 
+def _depth_record(msg: Any, *, topic: str, log_time_ns: int, pixels: np.ndarray, encoding: str,
+                  scale: float) -> DepthImage:
+    """The :class:`DepthImage` of a depth message (its header's stamp and frame), its pixels made read-only."""
+    pixels.flags.writeable = False
+    return DepthImage(
+        topic=topic,
+        log_time_ns=log_time_ns,
+        header_stamp_ns=stamp_ns(msg.header.stamp),
+        frame_id=str(msg.header.frame_id),
+        pixels=pixels,
+        encoding=encoding,
+        depth_scale_m=scale,
+    )
+
+
 _COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")  # compressed_depth_image_transport's ConfigHeader
 
 
@@ -113,7 +128,7 @@ def decode_compressed_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthI
     head = _COMPRESSED_DEPTH_HEADER.size
     if buf.size <= head:
         raise LogReadError(f"topic {topic}: compressedDepth data of {buf.size} bytes holds no image")
-    _, quant_a, quant_b = _COMPRESSED_DEPTH_HEADER.unpack_from(buf.tobytes()[:head])
+    _, quant_a, quant_b = _COMPRESSED_DEPTH_HEADER.unpack_from(buf[:head].tobytes())
     img = cv2.imdecode(np.ascontiguousarray(buf[head:]), cv2.IMREAD_UNCHANGED)
     if img is None or img.ndim != 2 or img.dtype != np.uint16:
         got = "nothing" if img is None else f"a {img.dtype} image of shape {img.shape}"
@@ -127,16 +142,7 @@ def decode_compressed_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthI
         scale = 1.0
     else:
         pixels, scale = img, 0.001
-    pixels.flags.writeable = False
-    return DepthImage(
-        topic=topic,
-        log_time_ns=log_time_ns,
-        header_stamp_ns=stamp_ns(msg.header.stamp),
-        frame_id=str(msg.header.frame_id),
-        pixels=pixels,
-        encoding=enc,
-        depth_scale_m=scale,
-    )
+    return _depth_record(msg, topic=topic, log_time_ns=log_time_ns, pixels=pixels, encoding=enc, scale=scale)
 
 
 def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
@@ -168,16 +174,7 @@ def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
         pixels = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
     if not pixels.dtype.isnative:
         pixels = pixels.astype(pixels.dtype.newbyteorder("="))
-    pixels.flags.writeable = False
-    return DepthImage(
-        topic=topic,
-        log_time_ns=log_time_ns,
-        header_stamp_ns=stamp_ns(msg.header.stamp),
-        frame_id=str(msg.header.frame_id),
-        pixels=pixels,
-        encoding=enc,
-        depth_scale_m=scale,
-    )
+    return _depth_record(msg, topic=topic, log_time_ns=log_time_ns, pixels=pixels, encoding=enc, scale=scale)
 
 
 def decode_camera_info(msg: Any, *, topic: str, log_time_ns: int) -> CameraInfo:

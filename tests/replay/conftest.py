@@ -337,3 +337,25 @@ def make_session(tmp_path: Path) -> Callable[..., Session]:
         return write_session(kind, tmp_path / f"{name}_{kind}{SUFFIX[kind]}", **options)
 
     return make
+
+
+def rewrite_mcap(src: Path, dst: Path, **writer_kw: Any) -> None:
+    """The same messages (times, sequence numbers, channel metadata) in an MCAP written with other ``mcap``
+    ``Writer`` settings: no indexes, no chunks, small chunks, no summary."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with src.open("rb") as f, dst.open("wb") as g:
+        r = make_reader(f)
+        w = Writer(g, **writer_kw)
+        w.start(profile=r.get_header().profile, library="test")
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        for schema, ch, m in r.iter_messages():
+            if schema is not None and schema.id not in sids:
+                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if ch.id not in cids:
+                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids.get(ch.schema_id, 0),
+                                                 dict(ch.metadata))
+            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()

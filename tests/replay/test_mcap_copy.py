@@ -8,12 +8,12 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from mcap.writer import IndexType, Writer
+from mcap.writer import IndexType
 
 from replay.errors import LogReadError
 from replay.sinks import McapAnnotator
 from replay.sources import open_log
-from tests.replay.conftest import DEPTH_TOPIC
+from tests.replay.conftest import DEPTH_TOPIC, rewrite_mcap
 from tests.replay.test_sinks import PREFIX, MakeSession, annotate, check_estimates, raw_by_topic, synthetic_outputs
 
 
@@ -32,7 +32,7 @@ def chunk_bytes(path: Path) -> list[bytes]:
 def test_indexed_input_chunks_are_copied_as_they_are(make_session: MakeSession, tmp_path: Path) -> None:
     s = make_session("mcap_ros2")
     inp = tmp_path / "small_chunks.mcap"  # chunks of a few frames each, as in a long recording
-    _rewrite(s.path, inp, chunk_size=4096)
+    rewrite_mcap(s.path, inp, chunk_size=4096)
     outputs = synthetic_outputs(s)
     out = tmp_path / "annotated.mcap"
     ann = annotate(inp, out, outputs, compression="lz4")
@@ -79,24 +79,6 @@ def test_indexed_input_chunks_are_copied_as_they_are(make_session: MakeSession, 
             check_estimates(log, outputs)
 
 
-def _rewrite(src: Path, dst: Path, **writer_kw: Any) -> None:
-    """The same messages in an MCAP written with other writer settings (no indexes, no chunks)."""
-    with src.open("rb") as f, dst.open("wb") as g:
-        r = make_reader(f)
-        w = Writer(g, **writer_kw)
-        w.start(profile=r.get_header().profile, library="test")
-        sids: dict[int, int] = {}
-        cids: dict[int, int] = {}
-        for schema, ch, m in r.iter_messages():
-            if schema is not None and schema.id not in sids:
-                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if ch.id not in cids:
-                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids.get(ch.schema_id, 0),
-                                                 dict(ch.metadata))
-            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()
-
-
 @pytest.mark.parametrize(
     "writer_kw",
     [{"index_types": IndexType.NONE}, {"index_types": IndexType.CHUNK}, {"use_chunking": False}],
@@ -107,7 +89,7 @@ def test_other_inputs_are_copied_message_by_message(
 ) -> None:
     s = make_session("mcap_ros2")
     inp = tmp_path / "rewritten.mcap"
-    _rewrite(s.path, inp, **writer_kw)
+    rewrite_mcap(s.path, inp, **writer_kw)
     outputs = synthetic_outputs(s)
     out = tmp_path / "annotated.mcap"
     ann = annotate(inp, out, outputs)
@@ -161,7 +143,7 @@ def test_logs_written_by_ros_tooling_are_copied_chunk_for_chunk(
 def test_a_chunk_index_that_points_at_no_chunk_is_a_clear_error(make_session: MakeSession, tmp_path: Path) -> None:
     s = make_session("mcap_ros2")
     inp = tmp_path / "bad_index.mcap"
-    _rewrite(s.path, inp, chunk_size=4096)
+    rewrite_mcap(s.path, inp, chunk_size=4096)
     with inp.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None

@@ -23,6 +23,7 @@ from tests.replay.conftest import (
     WRENCH_TOPIC,
     K,
     force_at,
+    rewrite_mcap,
     torque_at,
 )
 
@@ -291,31 +292,10 @@ def test_truncated_mcap_message(make_session: MakeSession, tmp_path: Path) -> No
 
 def _copy_without_index(src: Path, dst: Path) -> None:
     """Re-write an MCAP with no chunk index, no statistics and no summary (as a crashed recorder's salvage)."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, IndexType, Writer
+    from mcap.writer import CompressionType, IndexType
 
-    with src.open("rb") as fi, dst.open("wb") as fo:
-        r = make_reader(fi)
-        w = Writer(
-            fo,
-            compression=CompressionType.NONE,
-            index_types=IndexType.NONE,
-            use_chunking=False,
-            use_statistics=False,
-            use_summary_offsets=False,
-            repeat_channels=False,
-            repeat_schemas=False,
-        )
-        w.start(profile=r.get_header().profile, library="test")
-        sids: dict[int, int] = {}
-        cids: dict[int, int] = {}
-        for schema, ch, m in r.iter_messages():
-            if schema is not None and schema.id not in sids:
-                sids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if ch.id not in cids:
-                cids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sids.get(ch.schema_id, 0))
-            w.add_message(cids[ch.id], m.log_time, m.data, m.publish_time)
-        w.finish()
+    rewrite_mcap(src, dst, compression=CompressionType.NONE, index_types=IndexType.NONE, use_chunking=False,
+                 use_statistics=False, use_summary_offsets=False, repeat_channels=False, repeat_schemas=False)
 
 
 def test_mcap_without_summary_reads_linearly(make_session: MakeSession, tmp_path: Path) -> None:
