@@ -891,8 +891,10 @@ def training_data_from_dataset(
         center = np.asarray(entry.center_m, dtype=np.float64)
         scale = float(entry.scale_m)
         verts = ((np.asarray(arr["mesh_vertices_m"], np.float64) - center) / scale).astype(np.float32)
+        fixture = entry.meta.get("fixture_box_m")
         objects.append(ObjectInfo(name=entry.name, center_m=center, scale_m=scale, mesh_vertices=verts,
-                                  mesh_faces=np.asarray(arr["mesh_faces"], np.int32)))
+                                  mesh_faces=np.asarray(arr["mesh_faces"], np.int32),
+                                  fixture_box_m=None if fixture is None else np.asarray(fixture, np.float64)))
         nominal.append(_scene_from_arrays(arr, i, f"{entry.name}/nominal", deformed=False))
         index[entry.name] = i
     if val_split not in ("train", "test"):
@@ -1009,6 +1011,11 @@ def train_dataset(
         if sc.contact_points is not None:
             contact_sets.setdefault(sc.object_index, []).append(sc.contact_points)
     result.model.record_code_statistics(contact_sets)  # the estimator's default prior on c
+    reactions: dict[int, list[np.ndarray]] = {}
+    for sc in data.train:
+        if sc.reaction_N is not None:
+            reactions.setdefault(sc.object_index, []).append(np.asarray(sc.reaction_N, np.float64))
+    result.model.record_force_range({i: np.stack(u) for i, u in reactions.items()})
     save_model(result.model, paths["model"], metadata=summary)
     return TrainOutputs(result=result, paths=paths)
 

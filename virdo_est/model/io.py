@@ -4,8 +4,10 @@ Layout. Tensors: the model's ``state_dict`` (float32, or float16 when saved with
 loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32 normalised frame and
 ``objects.<i>.mesh_faces`` (F, 3) int32. Metadata (all strings): ``format`` = ``virdo-est-model``,
 ``format_version`` = :data:`FORMAT_VERSION`, ``config`` (ModelConfig JSON), ``objects`` (JSON list of
-``{"name", "center_m", "scale_m"}``, plus ``"code_mean"`` and ``"code_std"`` where known: the statistics of
-the object's training contact features, the estimator's default prior on c) and ``user`` (JSON of the
+``{"name", "center_m", "scale_m"}``, plus where known ``"code_mean"`` and ``"code_std"`` (the statistics of
+the object's training contact features, the estimator's default prior on c), ``"fixture_box_m"`` (the box the
+gripper clamps) and ``"reaction_lo_N"``, ``"reaction_hi_N"``, ``"reaction_max_N"`` (the training reactions'
+range)) and ``user`` (JSON of the
 caller's ``metadata``).
 
 Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
@@ -73,6 +75,13 @@ def save_model(
         if obj.code_mean is not None and obj.code_std is not None:
             entry["code_mean"] = [float(v) for v in obj.code_mean]
             entry["code_std"] = [float(v) for v in obj.code_std]
+        if obj.fixture_box_m is not None:
+            entry["fixture_box_m"] = [float(v) for v in obj.fixture_box_m]
+        if obj.reaction_lo_N is not None and obj.reaction_hi_N is not None:
+            entry["reaction_lo_N"] = [float(v) for v in obj.reaction_lo_N]
+            entry["reaction_hi_N"] = [float(v) for v in obj.reaction_hi_N]
+        if obj.reaction_max_N is not None:
+            entry["reaction_max_N"] = float(obj.reaction_max_N)
         table.append(entry)
     try:
         user = json.dumps(metadata or {}, sort_keys=True)
@@ -142,6 +151,10 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
                 scale_m=float(entry["scale_m"]), mesh_vertices=verts, mesh_faces=faces,
                 code_mean=None if entry.get("code_mean") is None else np.asarray(entry["code_mean"], np.float64),
                 code_std=None if entry.get("code_std") is None else np.asarray(entry["code_std"], np.float64),
+                fixture_box_m=_opt_array(entry, "fixture_box_m"),
+                reaction_lo_N=_opt_array(entry, "reaction_lo_N"),
+                reaction_hi_N=_opt_array(entry, "reaction_hi_N"),
+                reaction_max_N=None if entry.get("reaction_max_N") is None else float(entry["reaction_max_N"]),
             ))
         except KeyError as exc:
             raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None
@@ -171,6 +184,11 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
     model.load_state_dict(tensors)
     model.eval()
     return model
+
+
+def _opt_array(entry: dict[str, Any], key: str) -> np.ndarray | None:
+    value = entry.get(key)
+    return None if value is None else np.asarray(value, np.float64)
 
 
 def _read_bytes(path: Path) -> bytes:

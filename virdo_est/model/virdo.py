@@ -37,7 +37,11 @@ class ObjectInfo:
     (x_m - center_m) / scale_m); mesh_vertices (V, 3) float32 normalised frame, nominal shape;
     mesh_faces (F, 3) int32; code_mean / code_std (k,) float64 or None: mean and std of the contact features
     c = ReLU(fc1(PointNet(Q))) over the object's training BCs (the estimator's default prior on c; None in
-    files written before they were recorded).
+    files written before they were recorded). fixture_box_m (6,) float64 or None: ``[xmin, ymin, zmin, xmax,
+    ymax, zmax]`` metres, object frame, the box the fixture (gripper) clamps (from the dataset: the spec's
+    ``[fixture]`` or the built-in recipe); replay excludes it from the object cloud. reaction_lo_N /
+    reaction_hi_N (3,) float64 or None: per-axis range of the fixture reactions u over the object's training
+    scenes, newtons, object frame; reaction_max_N: the largest |u| there (the estimator flags forces outside).
     """
 
     name: str
@@ -47,6 +51,10 @@ class ObjectInfo:
     mesh_faces: np.ndarray
     code_mean: np.ndarray | None = None
     code_std: np.ndarray | None = None
+    fixture_box_m: np.ndarray | None = None
+    reaction_lo_N: np.ndarray | None = None  # noqa: N815 (unit suffix)
+    reaction_hi_N: np.ndarray | None = None  # noqa: N815 (unit suffix)
+    reaction_max_N: float | None = None  # noqa: N815 (unit suffix)
 
     def __post_init__(self) -> None:
         center = np.asarray(self.center_m, dtype=np.float64)
@@ -78,6 +86,26 @@ class ObjectInfo:
                 raise ConfigError(f"object {self.name!r}: code_mean/code_std must be finite, of one length, std >= 0")
             object.__setattr__(self, "code_mean", m)
             object.__setattr__(self, "code_std", sd)
+        if self.fixture_box_m is not None:
+            box = np.asarray(self.fixture_box_m, dtype=np.float64).reshape(-1)
+            if box.shape != (6,) or not np.all(np.isfinite(box)) or not np.all(box[3:] > box[:3]):
+                raise ConfigError(f"object {self.name!r}: fixture_box_m must be [xmin, ymin, zmin, xmax, ymax, zmax] "
+                                  f"with max > min, got {self.fixture_box_m!r}")
+            object.__setattr__(self, "fixture_box_m", box)
+        if (self.reaction_lo_N is None) != (self.reaction_hi_N is None):
+            raise ConfigError(f"object {self.name!r}: reaction_lo_N and reaction_hi_N come together or not at all")
+        if self.reaction_lo_N is not None and self.reaction_hi_N is not None:
+            lo = np.asarray(self.reaction_lo_N, dtype=np.float64).reshape(-1)
+            hi = np.asarray(self.reaction_hi_N, dtype=np.float64).reshape(-1)
+            if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+                                                            and np.all(hi >= lo)):
+                raise ConfigError(f"object {self.name!r}: reaction_lo_N/reaction_hi_N must be finite (3,), hi >= lo")
+            object.__setattr__(self, "reaction_lo_N", lo)
+            object.__setattr__(self, "reaction_hi_N", hi)
+        if self.reaction_max_N is not None:
+            if not (np.isfinite(self.reaction_max_N) and float(self.reaction_max_N) >= 0):
+                raise ConfigError(f"object {self.name!r}: reaction_max_N must be finite and >= 0")
+            object.__setattr__(self, "reaction_max_N", float(self.reaction_max_N))
 
     def to_normalised(self, points_m: np.ndarray) -> np.ndarray:
         """(…, 3) metres, object frame → normalised frame, float32."""
@@ -207,6 +235,18 @@ class VirdoModel(nn.Module):
                 raise ConfigError(f"contact features have {codes.shape[1]} values, the model's k is {k}")
             self.objects[idx] = replace(
                 self.objects[idx], code_mean=codes.mean(axis=0), code_std=codes.std(axis=0)
+            )
+
+    def record_force_range(self, reactions: dict[int, np.ndarray]) -> None:
+        """Set each listed object's ``reaction_lo_N`` / ``reaction_hi_N`` / ``reaction_max_N`` from its training
+        reactions ``{object index: (n, 3) newtons}``. Objects not listed keep theirs."""
+        for idx, values in reactions.items():
+            u = np.asarray(values, dtype=np.float64).reshape(-1, 3)
+            if len(u) == 0:
+                continue
+            self.objects[idx] = replace(
+                self.objects[idx], reaction_lo_N=u.min(axis=0), reaction_hi_N=u.max(axis=0),
+                reaction_max_N=float(np.linalg.norm(u, axis=1).max()),
             )
 
     def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:
