@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "inspect": ("replay.commands.inspect", "Topics, types, rates and what replay would use, for a log."),
     "calibrate": ("replay.commands.calibrate", "F/T bias and payload, hand-eye, object pose calibration."),
     "replay": ("replay.commands.replay", "Estimate shapes over a recorded log; write .rrd, annotated .mcap, report."),
+    "batch": ("replay.commands.batch", "Replay every log under a folder, serially or on Ray; OUT/batch.json."),
 }
 
 

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -89,6 +90,21 @@ class ReplayOptions:
     """Look for the sidecar next to the log when ``truth`` is None."""
     max_frames: int | None = None
     """Stop after this many frames (None: all)."""
+    start_ns: int | None = None
+    """A time window (log time, ns): only the frames with ``start_ns <= log time < end_ns`` are kept (written,
+    reported, compared with the truth); None: no bound. Frames before the window's warm-up are read (their TF
+    kept) but not estimated; reading stops after its overlap. The time slices of :mod:`replay.batch`."""
+    end_ns: int | None = None
+    """See ``start_ns``."""
+    warmup_ns: int = 0
+    """Frames in ``[start_ns - warmup_ns, start_ns)`` are estimated and discarded: the filter's state settles
+    before the first kept frame."""
+    overlap_ns: int = 0
+    """Frames in ``[end_ns, end_ns + overlap_ns)`` are estimated and discarded: with ``smooth="rts"`` the
+    backward pass over the kept frames has the frames after them."""
+    on_frame: Callable[[Any], None] | None = None
+    """Called with each kept frame's output (:func:`replay.writeout.frame_output`, no depth image; smoothed with
+    ``smooth="rts"``) in frame order: how a time slice hands its estimates back."""
     crop_margin_m: float = 0.03
     """Margin around the nominal shape's bounding box of the default crop box (m); the deflection of the tool
     must stay inside it."""
@@ -226,6 +242,12 @@ def _resolve_object(model: Any, options: ReplayOptions, calib: CalibrationFile |
     if len(names) == 1:
         return names[0]
     raise ReplayError(f"the model holds several objects ({', '.join(names)}): choose one with --object")
+
+
+def deflection_scale_for(options: ReplayOptions, nominal_m: F64) -> float:
+    """The deflection (m) shown in the outputs' top colour: ``options.deflection_scale_m``, else 5 % of the
+    tool's length (its nominal shape's largest extent)."""
+    return options.deflection_scale_m or 0.05 * float(np.ptp(nominal_m, axis=0).max())
 
 
 def default_crop_box(nominal_m: F64, *, frame: str, margin_m: float) -> CropBox:
@@ -639,7 +661,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         pre = SessionPreprocessor(calibration=calib_file, ft=ft, config=pre_config)
         # bounded memory on long logs: the estimator's history keeps no shape arrays (smoothing recomputes them)
         estimator = Estimator(model, object=obj_name, config=EstimatorConfig(keep_shapes=False))
-        deflection_scale = opts.deflection_scale_m or 0.05 * float(np.ptp(nominal_m, axis=0).max())
+        deflection_scale = deflection_scale_for(opts, nominal_m)
         writing = opts.rrd is not None or opts.mcap is not None
         writer = None
         if writing and opts.concurrent_write:
@@ -674,8 +696,17 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                     break
                 t_got = time.perf_counter()
                 times.read += t_got - t_read
+                if not _in_window(frame.log_time_ns, opts, margins=True):  # before the warm-up, or past the end
+                    if opts.end_ns is not None and frame.log_time_ns >= opts.end_ns + opts.overlap_ns:
+                        break
+                    pre.add_transforms(frame.transforms)
+                    t_read = time.perf_counter()
+                    continue
                 results.append(_process_frame(frame, pre, estimator, flags, times, poses=opts.rrd is not None))
-                if writer is not None and opts.smooth == "none":
+                kept = _in_window(frame.log_time_ns, opts)
+                if kept and opts.on_frame is not None and opts.smooth == "none":
+                    opts.on_frame(frame_output(results[-1], object_frame=object_frame))
+                if writer is not None and opts.smooth == "none" and kept:
                     t_put = time.perf_counter()
                     writer.put(with_depth(frame_output(results[-1], object_frame=object_frame), frame.depth,
                                           camera_matrix(frame)))
@@ -684,14 +715,19 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 bar.update(1)
                 t_read = time.perf_counter()
             if not results:
-                raise ReplayError(f"{log}: no depth frame could be aligned (topic {selection.depth})")
+                where = "" if opts.start_ns is None and opts.end_ns is None else " in the time window"
+                raise ReplayError(f"{log}: no depth frame could be aligned{where} (topic {selection.depth})")
             bar.close()  # before the smoother; the finally below closes it on errors (closing twice is harmless)
             align_stats = dict(stats.as_dict())
             if opts.smooth == "rts":  # shapes recomputed from the smoothed codes, each handed to the writer at once
                 smoothed = []
                 t0 = time.perf_counter()
                 for r, est in zip(results, estimator.iter_smoothed(), strict=True):
+                    if not _in_window(r.log_time_ns, opts):  # a warm-up or overlap frame
+                        continue
                     smoothed.append(replace(r, estimate=est))
+                    if opts.on_frame is not None:
+                        opts.on_frame(frame_output(smoothed[-1], object_frame=object_frame))
                     if writer is not None:
                         t_put = time.perf_counter()
                         writer.put(frame_output(smoothed[-1], object_frame=object_frame))
@@ -700,6 +736,10 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                     smoothed[-1] = _slimmed(smoothed[-1], shape=keep_shapes, cloud=later)
                 times.smooth += time.perf_counter() - t0
                 results = smoothed
+            else:
+                results = [r for r in results if _in_window(r.log_time_ns, opts)]
+            if not results:
+                raise ReplayError(f"{log}: no depth frame in the time window [{opts.start_ns}, {opts.end_ns})")
         except BaseException:
             if writer is not None:
                 writer.abort()
@@ -775,8 +815,17 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     return report
 
 
+def _in_window(log_time_ns: int, opts: ReplayOptions, *, margins: bool = False) -> bool:
+    """Whether a frame is in ``opts``' time window (``margins``: its warm-up and overlap included)."""
+    lo, hi = opts.start_ns, opts.end_ns
+    if margins:
+        lo = None if lo is None else lo - opts.warmup_ns
+        hi = None if hi is None else hi + opts.overlap_ns
+    return (lo is None or log_time_ns >= lo) and (hi is None or log_time_ns < hi)
+
+
 def _options_dict(opts: ReplayOptions) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for k, v in asdict(opts).items():
+    for k, v in asdict(replace(opts, on_frame=None)).items():
         out[k] = str(v) if isinstance(v, Path) else v
     return out
