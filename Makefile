@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q -U pip
 	$(PY) -m pip install -q torch==2.13.0          # CPU build; a bare 'torch' pulls a multi-GB CUDA build
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,ray]'       # ray: the batch command's Ray engine (tests included)
 	@touch $(STAMP)
 
 demo: $(STAMP)
