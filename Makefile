@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(VENV)/bin/virdo-est demo --out out/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -n 2 tests
+	$(PY) -m pytest -n 2 --dist loadgroup tests   # loadgroup: the tests of one xdist_group share a worker (one local Ray)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check virdo_est replay calibration tests benchmarks

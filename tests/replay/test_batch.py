@@ -25,7 +25,7 @@ from replay.batch import BatchOptions, discover_logs, output_names, replay_logs,
 from replay.cli import main
 from replay.errors import ReplayError
 from replay.pipeline import ReplayOptions, replay_log
-from replay.simulate import SessionConfig, SessionInfo, simulate_session
+from replay.simulate import CameraConfig, SessionConfig, SessionInfo, simulate_session
 
 pytestmark = pytest.mark.xdist_group("ray")
 
@@ -34,7 +34,10 @@ OBJECT = "spatula"
 
 
 def _cfg(**kw: Any) -> SessionConfig:
-    return replace(SessionConfig(object=OBJECT, frames=20, mesh_size_m=0.006, seed=11), **kw)
+    """Small sessions: 20 frames (the shortest with a static stretch for the tare), a 320 x 240 camera (the
+    default's field of view)."""
+    camera = CameraConfig(width=320, height=240, focal_px=307.5)
+    return replace(SessionConfig(object=OBJECT, frames=20, mesh_size_m=0.006, seed=11, camera=camera), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +51,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> dict[str, SessionInfo]:
            for i, fmt in enumerate(("mcap", "ros1", "ros2"))}
     (logs / "notes.txt").write_text("not a log\n")
     (root / "long").mkdir()
-    out["long"] = simulate_session(root / "long" / "long_run", config=_cfg(frames=75, seed=5))
+    out["long"] = simulate_session(root / "long" / "long_run", config=_cfg(frames=60, seed=5))
     return out
 
 
@@ -243,13 +246,13 @@ def test_a_time_window_keeps_its_frames_and_warms_up_on_the_ones_before(fleet: d
     full_rep, full = _frames(log)
     times = [f.log_time_ns for f in full]
     # a warm-up that reaches back to the first frame replays exactly what the serial replay did
-    rep, part = _frames(log, start_ns=times[40], end_ns=times[60], warmup_ns=times[40] - times[0])
-    assert [f.index for f in part] == list(range(40, 60))
+    rep, part = _frames(log, start_ns=times[30], end_ns=times[50], warmup_ns=times[30] - times[0])
+    assert [f.index for f in part] == list(range(30, 50))
     assert rep.frames == 20
-    for a, b in zip(full[40:60], part, strict=True):
+    for a, b in zip(full[30:50], part, strict=True):
         np.testing.assert_array_equal(a.latent, b.latent)
         np.testing.assert_array_equal(a.vertices_m, b.vertices_m)
-    assert full_rep.frames == 75
+    assert full_rep.frames == 60
 
 
 def _states(path: Path) -> list[Any]:
@@ -274,16 +277,16 @@ def test_a_long_log_in_time_slices_agrees_with_the_serial_replay(fleet: dict[str
     rep = replay_sliced(info.log_path, out, BatchOptions(model=MODEL, rrd=False, progress=False), slices=2,
                         warmup_s=0.5)
     assert sorted(p.name for p in out.iterdir()) == ["long_run.annotated.mcap", "long_run.report.json"]
-    assert rep["frames"] == serial.frames == 75
-    assert sum(s["frames"] for s in rep["slices"]) == 75
-    assert min(s["frames"] for s in rep["slices"]) >= 30
+    assert rep["frames"] == serial.frames == 60
+    assert sum(s["frames"] for s in rep["slices"]) == 60
+    assert min(s["frames"] for s in rep["slices"]) >= 25
     a = _estimates(tmp_path / "serial.annotated.mcap")
     b = _estimates(out / "long_run.annotated.mcap")
     assert [(t, lt) for t, lt, _ in a] == [(t, lt) for t, lt, _ in b]  # the same frames, in the same order
     first = rep["slices"][0]["frames"]
     assert [m for m in a if m[0] == "/virdo_est/state"][:first] == [m for m in b if m[0] == "/virdo_est/state"][:first]
     sa, sb = _states(tmp_path / "serial.annotated.mcap"), _states(out / "long_run.annotated.mcap")
-    assert [m.frame_index for m in sb] == list(range(75))
+    assert [m.frame_index for m in sb] == list(range(60))
 
     def tip(m: Any) -> np.ndarray:
         return np.array([m.tip_deflection.x, m.tip_deflection.y, m.tip_deflection.z])
