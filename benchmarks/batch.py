@@ -75,13 +75,13 @@ def main() -> None:
     # ---- 1. sessions per hour ------------------------------------------------------------------------------
     frames = round(args.session_s * 30)
     fleet = work / f"fleet_{args.sessions}x{frames}"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     fleet.mkdir(exist_ok=True)
     t = time.perf_counter()
     logs = [_simulate(fleet / f"s{i:02d}", frames, seed=100 + i) for i in range(args.sessions)]
     print(f"fleet: {len(logs)} sessions of {frames} frames ({args.session_s:g} s), simulated/reused in "
           f"{time.perf_counter() - t:.0f} s")
     runs: dict[str, Any] = {}
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         for label, engine, workers in (("serial", "serial", None), ("ray-1", "ray", 1), ("ray-2", "ray", 2)):
             out = work / f"out_{label}"
@@ -140,8 +140,13 @@ def main() -> None:
                 "tip_deflection_mm_mean": acc_s.get("tip_deflection_m_mean", float("nan")) * 1e3,
             }
             f = figures["sliced"]
+            f["slice_ready_s"] = [s["ready_s"] for s in rep["slices"]]
+            f["slice_wall_s"] = [s["wall_s"] for s in rep["slices"]]
+            f["serial_stage_s"] = serial.stage_s
             print(f"  serial {serial_wall:6.1f} s, {args.slices} slices on Ray {sliced_wall:6.1f} s "
-                  f"({f['speedup']:.2f}x; the stitched write {f['write_s']:.1f} s of it)")
+                  f"({f['speedup']:.2f}x; the stitched write {f['write_s']:.1f} s of it); slices took "
+                  f"{', '.join(f'{w:.1f}' for w in f['slice_wall_s'])} s, the driver had them at "
+                  f"{', '.join(f'{w:.1f}' for w in f['slice_ready_s'])} s")
             print(f"  after the first slice ({len(later)} frames): tip deflection differs by "
                   f"{f['tip_diff_mm_mean']:.2f} mm on average (95th pct {f['tip_diff_mm_p95']:.2f}, max "
                   f"{f['tip_diff_mm_max']:.2f}); mean true tip deflection {f['tip_deflection_mm_mean']:.1f} mm")

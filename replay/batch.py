@@ -79,9 +79,10 @@ class BatchOptions:
     """Ray: times a log is run again when its worker process dies (never when the log itself fails)."""
     num_cpus: float = 1.0
     """CPUs each Ray task declares: the estimator uses one thread (the writer process beside it mostly waits)."""
-    memory_bytes: int | None = 2 << 30
-    """Memory each Ray task declares (bytes; None: none declared): peak RSS of a replay of the simulated
-    sessions here, writer process included, stayed under 1.5 GiB."""
+    memory_bytes: int | None = 3 << 29
+    """Memory each Ray task declares (bytes; None: none declared), 1.5 GiB: a replay's peak RSS here was 0.55 GiB
+    (150 frames) and 0.79 GiB (1800 frames; with a truth sidecar the frames' shapes are kept for the comparison,
+    ~145 kB a frame), its writer process's 0.49 GiB."""
     progress: bool = True
     """A progress bar over the logs on stderr."""
     use_truth: bool = True
@@ -197,16 +198,21 @@ def output_paths(out: Path, name: str, *, rrd: bool = True) -> dict[str, Path]:
     return paths
 
 
-def remove_outputs(out: Path, name: str) -> None:
-    """Remove a log's outputs and any temporary file of a writer that died before it could (``.<file>.*``)."""
+def remove_temporaries(out: Path, name: str) -> None:
+    """Remove the temporary files (``.<output>.*``) that a writer killed before it could left for a log."""
     for suffix in OUTPUT_SUFFIXES:
-        target = out / f"{name}{suffix}"
-        target.unlink(missing_ok=True)
-        for tmp in out.glob(f".{target.name}.*"):
+        for tmp in out.glob(f".{name}{suffix}.*"):
             if tmp.is_dir():
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 tmp.unlink(missing_ok=True)
+
+
+def remove_outputs(out: Path, name: str) -> None:
+    """Remove a log's outputs (those of an earlier run too) and its temporary files."""
+    for suffix in OUTPUT_SUFFIXES:
+        (out / f"{name}{suffix}").unlink(missing_ok=True)
+    remove_temporaries(out, name)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -344,10 +350,24 @@ def _model_path(model: str) -> Path:
     return default_model_path() if model == "default" else Path(model)
 
 
-def _run_ray(jobs: list[tuple[Path, str]], out: Path, options: BatchOptions) -> list[SessionResult]:
+def _check_fits(ray: Any, options: BatchOptions) -> int:
+    """The tasks the cluster runs at once (its CPUs ÷ a task's, or ``workers``); a one-line error when one task's
+    declared resources exceed the whole cluster's (Ray would wait for them for ever)."""
+    have = ray.cluster_resources()
+    cpus, memory = float(have.get("CPU", 0.0)), float(have.get("memory", 0.0))
+    if options.num_cpus > cpus:
+        raise ReplayError(f"each replay task declares {options.num_cpus:g} CPUs; the Ray cluster has {cpus:g}")
+    if options.memory_bytes is not None and options.memory_bytes > memory:
+        raise ReplayError(f"each replay task declares {options.memory_bytes / 2**30:.1f} GiB of memory; the Ray "
+                          f"cluster has {memory / 2**30:.1f} GiB")
+    return options.workers or max(1, int(cpus // options.num_cpus))
+
+
+def _run_ray(jobs: list[tuple[Path, str]], out: Path, options: BatchOptions) -> tuple[list[SessionResult], int]:
     model = _file_bytes(_model_path(options.model), "--model")
     calib = _file_bytes(options.calib, "--calib")
     with ray_session(options.ray_address, options.workers) as ray:
+        workers = _check_fits(ray, options)
         model_ref, calib_ref = ray.put(model), ray.put(calib)
         task = ray.remote(_ray_replay_one).options(
             num_cpus=options.num_cpus, memory=options.memory_bytes, max_retries=options.retries,
@@ -378,7 +398,7 @@ def _run_ray(jobs: list[tuple[Path, str]], out: Path, options: BatchOptions) -> 
                             time.perf_counter() - started[i],
                         )
                     bar.update(1)
-    return [results[i] for i in range(len(jobs))]
+    return [results[i] for i in range(len(jobs))], workers
 
 
 def _ray_error(exc: BaseException) -> str:
@@ -421,29 +441,27 @@ def replay_logs(
     for p in paths:
         if out.resolve() == p.resolve() or p.resolve() in out.resolve().parents:
             raise ReplayError(f"--out {out}: inside the log {p}")
+    if opts.model != "default" and not Path(opts.model).is_file():
+        raise ReplayError(f"--model {opts.model}: no such file")
     if opts.engine == "ray":
         import_ray()  # the missing extra is named before any work
     out.mkdir(parents=True, exist_ok=True)
     names = output_names(paths, Path(root) if root is not None else None)
     jobs = list(zip(paths, names, strict=True))
     t0 = time.perf_counter()
+    workers = 1 if opts.engine == "serial" else (opts.workers or slices)
     if slices > 1:
         sessions = [_sliced_session(log, name, out, opts, slices=slices, warmup_s=warmup_s, overlap_s=overlap_s)
                     for log, name in jobs]
     elif opts.engine == "ray":
-        sessions = _run_ray(jobs, out, opts)
+        sessions, workers = _run_ray(jobs, out, opts)
     else:
         sessions = _run_serial(jobs, out, opts)
-    workers = 1 if opts.engine == "serial" else (opts.workers or _cluster_cpus(opts))
+    for name in names:  # what a killed attempt of a retried log may have left (every task has finished)
+        remove_temporaries(out, name)
     result = BatchResult(opts.engine, workers, time.perf_counter() - t0, sessions, str(out))
     atomic_write(out / "batch.json", json.dumps(result.to_dict(), indent=2) + "\n")
     return result
-
-
-def _cluster_cpus(options: BatchOptions) -> int:
-    if options.ray_address is None:
-        return os.cpu_count() or 1
-    return 0  # a cluster's size is not ours to report: 0 = as many as it packed
 
 
 def replay_folder(folder: str | os.PathLike[str], out: str | os.PathLike[str],
@@ -541,7 +559,8 @@ def replay_sliced(
 
     with contextlib.ExitStack() as stack:
         if opts.engine == "ray":
-            ray = stack.enter_context(ray_session(opts.ray_address, opts.workers))
+            ray = stack.enter_context(ray_session(opts.ray_address, opts.workers or slices))
+            _check_fits(ray, opts)
             task = ray.remote(_slice_task).options(num_cpus=opts.num_cpus, memory=opts.memory_bytes,
                                                    max_retries=opts.retries, retry_exceptions=False)
             model_ref = ray.put(_file_bytes(_model_path(opts.model), "--model"))
@@ -567,6 +586,7 @@ def replay_sliced(
         def frames() -> Iterator[Any]:  # the slices' outputs in order, each as soon as its slice is done
             for k in range(len(parts)):
                 rep, outs = get(k)
+                rep["ready_s"] = time.perf_counter() - t0  # when the driver had it (from the start)
                 reports.append(rep)
                 yield from outs
 

@@ -697,7 +697,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
                 t_got = time.perf_counter()
                 times.read += t_got - t_read
                 if not _in_window(frame.log_time_ns, opts, margins=True):  # before the warm-up, or past the end
-                    if opts.end_ns is not None and frame.log_time_ns >= opts.end_ns + opts.overlap_ns:
+                    # (frames come in stamp order: one whose log time is late may still follow for a second)
+                    if opts.end_ns is not None and frame.log_time_ns >= opts.end_ns + opts.overlap_ns + 10**9:
                         break
                     pre.add_transforms(frame.transforms)
                     t_read = time.perf_counter()

@@ -242,17 +242,26 @@ def _frames(log: Path, **kw: Any) -> tuple[Any, list[Any]]:
 
 
 def test_a_time_window_keeps_its_frames_and_warms_up_on_the_ones_before(fleet: dict[str, SessionInfo]) -> None:
+    """With RTS smoothing: a window whose warm-up reaches back to the first frame and whose overlap reaches the
+    last one smooths exactly what the whole replay smoothed; its kept frames are those of the window."""
     log = fleet["long"].log_path
-    full_rep, full = _frames(log)
+    full_rep, full = _frames(log, smooth="rts")
     times = [f.log_time_ns for f in full]
-    # a warm-up that reaches back to the first frame replays exactly what the serial replay did
-    rep, part = _frames(log, start_ns=times[30], end_ns=times[50], warmup_ns=times[30] - times[0])
+    rep, part = _frames(log, smooth="rts", start_ns=times[30], end_ns=times[50], warmup_ns=times[30] - times[0],
+                        overlap_ns=times[-1] - times[50] + 1)
     assert [f.index for f in part] == list(range(30, 50))
     assert rep.frames == 20
+    assert rep.accuracy is not None
+    assert rep.accuracy["frames_compared"] == 20
     for a, b in zip(full[30:50], part, strict=True):
         np.testing.assert_array_equal(a.latent, b.latent)
         np.testing.assert_array_equal(a.vertices_m, b.vertices_m)
     assert full_rep.frames == 60
+    # without the overlap the backward pass misses the frames after the window: its last frames change most
+    _, short = _frames(log, smooth="rts", start_ns=times[30], end_ns=times[50], warmup_ns=times[30] - times[0])
+    d = [float(np.abs(a.latent - b.latent).max()) for a, b in zip(short, part, strict=True)]
+    assert d[-1] > 0
+    assert d[-1] > d[0]
 
 
 def _states(path: Path) -> list[Any]:
