@@ -450,9 +450,11 @@ def replay_logs(
     jobs = list(zip(paths, names, strict=True))
     t0 = time.perf_counter()
     workers = 1 if opts.engine == "serial" else (opts.workers or slices)
-    if slices > 1:
-        sessions = [_sliced_session(log, name, out, opts, slices=slices, warmup_s=warmup_s, overlap_s=overlap_s)
-                    for log, name in jobs]
+    if slices > 1:  # one Ray for all the logs' slices
+        ray_ctx = ray_session(opts.ray_address, opts.workers or slices) if opts.engine == "ray" else None
+        with ray_ctx or contextlib.nullcontext():
+            sessions = [_sliced_session(log, name, out, opts, slices=slices, warmup_s=warmup_s,
+                                        overlap_s=overlap_s) for log, name in jobs]
     elif opts.engine == "ray":
         sessions, workers = _run_ray(jobs, out, opts)
     else:
