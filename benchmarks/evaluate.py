@@ -55,7 +55,7 @@ def full_grid_baseline(model: Any, ds: Any, res: Any, args: argparse.Namespace) 
             theta_o = model.object_params(torch.tensor([idx]))
             Q = torch.from_numpy(np.asarray(arrays["contact_points"], np.float32)).unsqueeze(0)
             u = torch.from_numpy(np.asarray(arrays["reaction_N"], np.float32)).unsqueeze(0)
-            theta_d = model.deform_params(model.force_code(model.contact_feature(Q, None), u), torch.tensor([idx]))
+            theta_d = model.deform_params(model.force_code(model.contact_feature(Q, None), u), torch.tensor([idx]), u)
 
         def deformed(p: torch.Tensor, th_o: Any = theta_o, th_d: Any = theta_d) -> torch.Tensor:
             return model.sdf_deformed(p.unsqueeze(0), th_o, th_d)[0]

@@ -338,20 +338,22 @@ def _deform_params(
     where: str,
     *,
     z: torch.Tensor | None = None,
-) -> tuple[HypoParams, torch.Tensor]:
-    """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m))."""
+    u: torch.Tensor | None = None,
+) -> tuple[HypoParams, torch.Tensor, torch.Tensor]:
+    """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m) and force u
+    (1, 3) N); also returns z and u."""
     import torch
 
     with torch.no_grad():
-        if z is None:
+        if z is None or u is None:
             Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
             if len(Q) == 0:
                 raise DatasetError(f"{where}: contact_points is empty")
-            u = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
+            u_np = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
             Qt = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32)).unsqueeze(0)
-            ut = torch.from_numpy(u.astype(np.float32)).unsqueeze(0)
-            z = model.force_code(model.contact_feature(Qt, None), ut)
-        return model.deform_params(z, torch.tensor([idx])), z
+            u = torch.from_numpy(u_np.astype(np.float32)).unsqueeze(0)
+            z = model.force_code(model.contact_feature(Qt, None), u)
+        return model.deform_params(z, torch.tensor([idx]), u), z, u
 
 
 def _sdf_at(fn: Callable[[torch.Tensor], torch.Tensor], pts: np.ndarray, chunk: int) -> np.ndarray:
@@ -499,7 +501,7 @@ def evaluate(
             idx = indices[obj.name]
             where = f"dataset object {obj.name!r} bc {bc.bc}"
             arrays = bc.arrays()
-            theta_d, _ = _deform_params(model, arrays, idx, where)
+            theta_d, _, _ = _deform_params(model, arrays, idx, where)
             theta_o = theta_o_of[obj.name]
 
             def f_def(p: torch.Tensor, th_o: HypoParams = theta_o, th_d: HypoParams = theta_d) -> torch.Tensor:
@@ -671,13 +673,14 @@ def interpolate(
     nodes_t = torch.from_numpy(np.ascontiguousarray(nodes, dtype=np.float32)).unsqueeze(0)
     with torch.no_grad():
         theta_o = model.object_params(torch.tensor([idx]))
-        _, z_a = _deform_params(model, bc_a.arrays(), idx, f"dataset object {obj.name!r} bc {bc_a.bc}")
-        _, z_b = _deform_params(model, bc_b.arrays(), idx, f"dataset object {obj.name!r} bc {bc_b.bc}")
+        _, z_a, u_a = _deform_params(model, bc_a.arrays(), idx, f"dataset object {obj.name!r} bc {bc_a.bc}")
+        _, z_b, u_b = _deform_params(model, bc_b.arrays(), idx, f"dataset object {obj.name!r} bc {bc_b.bc}")
         results: list[InterpolationStep] = []
         meshes_m: list[SurfaceMesh] = []
         for i, t in enumerate(np.linspace(lo, hi, steps)):
             z = (1.0 - float(t)) * z_a + float(t) * z_b
-            theta_d, _ = _deform_params(model, {}, idx, "", z=z)
+            u_t = (1.0 - float(t)) * u_a + float(t) * u_b
+            theta_d, _, _ = _deform_params(model, {}, idx, "", z=z, u=u_t)
 
             def f(p: torch.Tensor, th_d: HypoParams = theta_d) -> torch.Tensor:
                 return model.sdf_deformed(p.unsqueeze(0), theta_o, th_d)[0]

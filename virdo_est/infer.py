@@ -480,7 +480,11 @@ class HyperAffine:
     u_std: Tensor  # (3,) float64
     lasts: list[tuple[Tensor, Tensor]]  # each MLP's last layer (weight, bias), float32
     spans: list[tuple[int, int]]  # rows lo:hi of each MLP in the stack
-    shapes: tuple[tuple[int, int], ...]  # the hypo-network's (out, in) layers that the MLPs generate
+    shapes: tuple[tuple[int, int], ...]  # the hypo-network's (out, in) layers as θ_d has them (3 outputs)
+    linear: bool = False
+    """The linear head (``deform_head == "linear"``): A_u is empty (z does not see the force) and the MLPs of
+    the last hypo layer generate J (9 outputs); :meth:`lasts_for` folds those MLPs' last layers with ũ, which
+    is the same as folding their output (the fold is linear), so θ_d comes out with 3 outputs."""
 
     @classmethod
     def of(cls, model: VirdoModel, obj_idx: int) -> HyperAffine:
@@ -502,24 +506,56 @@ class HyperAffine:
                 b0.append(W1[:, :m] @ b2 + W1[:, m:] @ alpha + first.bias.double())
                 lasts.append((last.weight.detach(), last.bias.detach()))
             bounds = np.cumsum([0] + [a.shape[0] for a in Ac])
+            linear = bool(model.linear_head)
+            shapes = list(model.deform_hyper.shapes)
+            if linear:
+                shapes[-1] = (3, shapes[-1][1])
             return cls(
                 int(obj_idx), torch.cat(Ac), torch.cat(Au), torch.cat(b0), model.u_mean.detach().double().clone(),
                 model.u_std.detach().double().clone(), lasts,
-                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)], tuple(model.deform_hyper.shapes),
+                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)], tuple(shapes), linear,
             )
+
+    def lasts_for(self, force_N: np.ndarray | None) -> list[tuple[Tensor, Tensor]]:
+        """The MLPs' last layers for a force (3,) N: as they are for the paper head; for the linear head, those
+        of the last hypo layer's weight and bias contracted with ũ = u / u_std."""
+        if not self.linear:
+            return self.lasts
+        if force_N is None:
+            raise InferenceError("the linear deformation head needs a force: estimating the force jointly with "
+                                 "c is supported for the paper head only")
+        ut = torch.as_tensor(np.asarray(force_N, dtype=np.float64).reshape(3) / self.u_std.numpy(),
+                             dtype=torch.float32)
+        out = list(self.lasts)
+        nl = len(self.shapes)
+        width = self.shapes[-1][1]
+        jw, jb = 2 * (nl - 1), 2 * (nl - 1) + 1
+        W, b = self.lasts[jw]  # (9·width, hid), (9·width,)
+        out[jw] = (torch.einsum("ijhk,j->ihk", W.reshape(3, 3, width, -1), ut).reshape(3 * width, -1),
+                   torch.einsum("ijh,j->ih", b.reshape(3, 3, width), ut).reshape(-1))
+        W, b = self.lasts[jb]  # (9, hid), (9,)
+        out[jb] = (torch.einsum("ijk,j->ik", W.reshape(3, 3, -1), ut), b.reshape(3, 3) @ ut)
+        return out
 
     def theta(self, c: np.ndarray, force_N: np.ndarray) -> HypoParams:
         """θ_d (batch 1, float32) for a contact feature c (k,) and a force (3,) N: the hyper-network's value,
         one product per MLP instead of its module calls."""
         A, b = self.pre_activation(force_N)
         with torch.no_grad():
-            return self.theta_at(A, b, torch.as_tensor(np.asarray(c, dtype=np.float32)))
+            return self.theta_at(A, b, torch.as_tensor(np.asarray(c, dtype=np.float32)), self.lasts_for(force_N))
 
-    def theta_at(self, A: Tensor, b: Tensor, v: Tensor) -> HypoParams:
-        """θ_d at v for the pre-activation map (A, b) of :meth:`pre_activation` (differentiable in v: the
-        Adam baseline back-propagates through it)."""
+    def theta_at(
+        self, A: Tensor, b: Tensor, v: Tensor, lasts: Sequence[tuple[Tensor, Tensor]] | None = None
+    ) -> HypoParams:
+        """θ_d at v for the pre-activation map (A, b) of :meth:`pre_activation` and the last layers of
+        :meth:`lasts_for` (None: the paper head's own) (differentiable in v: the Adam baseline
+        back-propagates through it)."""
+        if lasts is None:
+            if self.linear:
+                raise InferenceError("theta_at: the linear deformation head needs the lasts of a force")
+            lasts = self.lasts
         hidden = torch.relu(torch.addmv(b, A, v))
-        outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self.spans, self.lasts, strict=True)]
+        outs = [W @ hidden[lo:hi] + bl for (lo, hi), (W, bl) in zip(self.spans, lasts, strict=True)]
         return HypoParams(*self.pack(outs))
 
     def pack(
@@ -538,6 +574,10 @@ class HyperAffine:
         """(A, b) float32 with pre = A v + b: v = c for a given force (3,) N, or v = [c ; u_N] (k + 3) when
         ``force_N`` is None (the force estimated with c)."""
         with torch.no_grad():
+            if self.linear:  # z does not see the force (it enters through the folded last layer)
+                if force_N is None:
+                    self.lasts_for(None)  # raises: joint force estimation needs the paper head
+                return self.A_c.float().contiguous(), self.b0.float().contiguous()
             if force_N is None:  # ũ = (u − ū)/σ_u: A_u ũ = (A_u/σ_u) u − A_u (ū/σ_u)
                 A = torch.cat([self.A_c, self.A_u / self.u_std], dim=1)
                 b = self.b0 - self.A_u @ (self.u_mean / self.u_std)
@@ -618,6 +658,7 @@ class VirdoLatentProblem(LatentProblem):
         self._aff = aff
         # stacked over the target tensors (one pre-activation product per evaluation); rows lo:hi of target j
         self._A_all, self._b_all = aff.pre_activation(None if estimate_force else u)
+        self._lasts = aff.lasts_for(None if estimate_force else u)
         self.last_linearization: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
@@ -630,7 +671,7 @@ class VirdoLatentProblem(LatentProblem):
 
     # -- θ_d(v) and its tangents
     def _theta(self, v: Tensor) -> HypoParams:
-        return self._aff.theta_at(self._A_all, self._b_all, v)
+        return self._aff.theta_at(self._A_all, self._b_all, v, self._lasts)
 
     def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:
         outs, touts = [], []
@@ -638,7 +679,7 @@ class VirdoLatentProblem(LatentProblem):
         active = pre > 0
         # (Σ hid, 1 + d): the hidden activation and its d tangents, zero where the ReLU is off
         cols = torch.cat([pre.unsqueeze(1), self._A_all], dim=1).mul_(active.unsqueeze(1))
-        for (lo, hi), (W, bl) in zip(self._aff.spans, self._aff.lasts, strict=True):
+        for (lo, hi), (W, bl) in zip(self._aff.spans, self._lasts, strict=True):
             res = W @ cols[lo:hi]  # (numel, 1 + d)
             outs.append(res[:, 0] + bl)
             touts.append(res[:, 1:].t())  # (d, numel)

@@ -27,6 +27,7 @@ import math
 import os
 import struct
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -232,9 +233,13 @@ class TrainConfig:
     """Write the resumable checkpoint every this many epochs (and at the end of each stage)."""
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     """The validation CD used for early stopping."""
+    unloaded_scenes: int = 0
+    """Per object, this many unloaded scenes added to stage 2 (u = 0, the nominal shape's SDF as the deformed
+    one, the contact set of one of the object's training BCs: zero load deforms nothing, wherever the
+    contact): the paper head's only way to learn zero at zero load. The linear head needs none."""
 
     @classmethod
-    def for_profile(cls, profile: str = "cpu", *, quick: bool = False) -> TrainConfig:
+    def for_profile(cls, profile: str = "cpu", *, quick: bool = False, head: str | None = None) -> TrainConfig:
         """The shipped schedules.
 
         ``cpu``: the cpu network profile; Adam lr 1e-3 (stage 1) / 5e-4 (stage 2) — the public 1e-4 / 5e-5
@@ -245,6 +250,8 @@ class TrainConfig:
         ``quick``: ~1 minute in all (smoke runs).
         """
         model = ModelConfig.profile(profile)
+        if head is not None:
+            model = dataclasses.replace(model, deform_head=head)
         if profile == "paper" and not quick:
             return cls(model=model)
         losses = LossWeights(sdf=CPU_SDF_WEIGHT)
@@ -301,6 +308,8 @@ class TrainResult:
     seconds: dict[str, float]
     stopped_early: dict[str, bool]
     config: TrainConfig
+    warnings: tuple[str, ...] = ()
+    """Problems found at the end of a stage (dead or constant contact features, by object)."""
 
 
 # ---------------------------------------------------------------------------------------------- batches
@@ -406,7 +415,7 @@ def deform_loss(
     alpha = model.object_codes(batch.obj)
     c = model.contact_feature(batch.Q, batch.Q_mask)
     z = model.force_code(c, batch.u)
-    theta_d = model.deform_hyper(torch.cat([z, alpha if object_trainable else alpha.detach()], dim=1))
+    theta_d = model.deform_params(z, batch.obj, batch.u, alpha=alpha if object_trainable else alpha.detach())
     D = model.deformation(x, theta_d)
     s = model.sdf_nominal(x + D, theta_o)
     grad = spatial_gradient(s, x) if weights.normal or weights.eikonal else None
@@ -516,7 +525,7 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                 theta_o = model.object_params(obj)
                 c = model.contact_feature(torch.from_numpy(np.asarray(scene.contact_points))[None])
                 u = torch.from_numpy(np.asarray(scene.reaction_N, np.float32))[None]
-                theta_d = model.deform_params(model.force_code(c, u), obj)
+                theta_d = model.deform_params(model.force_code(c, u), obj, u)
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
@@ -667,7 +676,9 @@ def train(
     torch.manual_seed(config.seed)
     model = VirdoModel(config.model, data.objects)
     reactions = np.stack([np.asarray(s.reaction_N) for s in data.train]) if data.train else np.zeros((1, 3))
-    model.set_force_statistics(reactions)
+    model.set_force_statistics(reactions)  # before the unloaded scenes: their zeros carry no scale
+    if config.unloaded_scenes > 0:
+        data = dataclasses.replace(data, train=data.train + unloaded_scenes(data, config.unloaded_scenes))
     state = _State()
     resumed: tuple[dict[str, str], dict[str, Tensor]] | None = None
     if resume:
@@ -782,9 +793,13 @@ def train(
         if ckpt is not None:
             save_checkpoint(ckpt, model, optimizer, best_state=best_state, state=state, config=config)
     model.eval()
+    problems = contact_feature_health(model, data) if data.train else []
+    for line in problems:  # the estimator's prior on c is then degenerate and the contact is ignored
+        warnings.warn(f"training: {line}; the model ignores where the contact is (retrain with "
+                      "contact_activation='leaky_relu' or another seed)", UserWarning, stacklevel=2)
     return TrainResult(model=model, history=state.history, best_val_cd=dict(state.best_val_cd),
                        epochs_run=dict(state.epochs_run), seconds=dict(state.seconds),
-                       stopped_early=dict(state.stopped_early), config=config)
+                       stopped_early=dict(state.stopped_early), config=config, warnings=tuple(problems))
 
 
 class _NoBar:
@@ -891,7 +906,7 @@ def training_data_from_dataset(
         center = np.asarray(entry.center_m, dtype=np.float64)
         scale = float(entry.scale_m)
         verts = ((np.asarray(arr["mesh_vertices_m"], np.float64) - center) / scale).astype(np.float32)
-        fixture = entry.meta.get("fixture_box_m")
+        fixture = (getattr(entry, "meta", None) or {}).get("fixture_box_m")
         objects.append(ObjectInfo(name=entry.name, center_m=center, scale_m=scale, mesh_vertices=verts,
                                   mesh_faces=np.asarray(arr["mesh_faces"], np.int32),
                                   fixture_box_m=None if fixture is None else np.asarray(fixture, np.float64)))
@@ -915,6 +930,45 @@ def training_data_from_dataset(
                                    deformed=True, reaction=np.asarray(bc.reaction_N, np.float64))
         (train_s if bc.split == "train" else val_s).append(scene)
     return TrainingData(objects=objects, nominal=nominal, train=train_s, val=val_s)
+
+
+def unloaded_scenes(data: TrainingData, per_object: int) -> list[Scene]:
+    """``per_object`` unloaded scenes of each object that has training BCs: the nominal scene's query points,
+    SDF and surface with u = 0 and the contact set of one of the object's training BCs (spread over them)."""
+    out: list[Scene] = []
+    for nominal in data.nominal:
+        bcs = [s for s in data.train if s.object_index == nominal.object_index and s.contact_points is not None]
+        for j, bc in enumerate(_spread(bcs, per_object)):
+            out.append(dataclasses.replace(
+                nominal, contact_points=bc.contact_points, reaction_N=np.zeros(3),
+                name=f"{nominal.name or nominal.object_index}/unloaded_{j}",
+            ))
+    return out
+
+
+def contact_feature_health(model: VirdoModel, data: TrainingData) -> list[str]:
+    """Problems of the contact features c over each object's training contact sets, one line each: units that
+    are dead (c = 0 for every BC: a ReLU unit whose pre-activation is negative everywhere) or constant (std
+    below 1e-6 of the features' scale: c then carries no contact information). Empty when healthy."""
+    problems: list[str] = []
+    k = model.config.contact_dim
+    for i, obj in enumerate(model.objects):
+        sets = [s.contact_points for s in data.train if s.object_index == i and s.contact_points is not None]
+        if len(sets) < 2:
+            continue
+        with torch.no_grad():
+            codes = np.stack([model.contact_feature(torch.as_tensor(q)[None])[0].double().numpy() for q in sets])
+        std = codes.std(axis=0)
+        scale = max(float(np.abs(codes).max()), 1e-12)
+        dead = [j for j in range(k) if np.all(codes[:, j] == 0.0)]
+        flat = [j for j in range(k) if j not in dead and std[j] <= 1e-6 * scale]
+        if dead:
+            problems.append(f"object {obj.name!r}: contact feature unit(s) {dead} of {k} are dead (0 for all "
+                            f"{len(sets)} training BCs)")
+        if flat:
+            problems.append(f"object {obj.name!r}: contact feature unit(s) {flat} of {k} are constant over the "
+                            f"{len(sets)} training BCs (std {', '.join(f'{std[j]:.1e}' for j in flat)})")
+    return problems
 
 
 def _scene_from_arrays(
@@ -955,16 +1009,28 @@ def train_dataset(
     progress: bool = True,
     config: TrainConfig | None = None,
     minutes: float | None = None,
+    head: str | None = None,
+    unloaded: int | None = None,
+    seed: int | None = None,
 ) -> TrainOutputs:
     """Train on a dataset directory and write the model plus, next to it, the loss curves (CSV + PNG), the
     resolved config (JSON) and the checkpoint (see :func:`output_paths`).
 
     epochs: overrides both stages' maximum epochs (``--epochs``); quick: the ~1-minute schedule;
     minutes: the total wall-time budget of both stages (``--minutes``), split between them in the profile's
-    proportion.
+    proportion; head: the deformation head (``--head``: ``paper`` or ``linear``; None: the profile's);
+    unloaded: unloaded scenes per object (``--unloaded``; None: the config's); seed: the training seed.
     """
     if config is None:
-        config = TrainConfig.for_profile(profile, quick=quick)
+        config = TrainConfig.for_profile(profile, quick=quick, head=head)
+    elif head is not None:
+        config = dataclasses.replace(config, model=dataclasses.replace(config.model, deform_head=head))
+    if unloaded is not None:
+        if unloaded < 0:
+            raise ConfigError(f"--unloaded must be >= 0, got {unloaded}")
+        config = dataclasses.replace(config, unloaded_scenes=int(unloaded))
+    if seed is not None:
+        config = dataclasses.replace(config, seed=int(seed))
     if minutes is not None:
         if not minutes > 0:
             raise ConfigError(f"--minutes must be > 0, got {minutes}")
@@ -1005,6 +1071,8 @@ def train_dataset(
         "dataset": str(Path(dataset)),
         "train_scenes": len(data.train),
         "val_scenes": len(data.val),
+        "unloaded_scenes_per_object": config.unloaded_scenes,
+        "warnings": list(result.warnings),
     }
     contact_sets: dict[int, list[np.ndarray]] = {}
     for sc in data.train:

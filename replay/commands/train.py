@@ -23,17 +23,25 @@ import click
 @click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
 @click.option("--minutes", type=float, default=None,
               help="Total wall-time budget of both stages (default: the profile's, 55 min for cpu).")
+@click.option("--head", type=click.Choice(["paper", "linear"]), default=None,
+              help="Deformation head: paper (the paper's) or linear (D = J(x; c)·u: zero at zero load, linear "
+                   "in the load). Default: the profile's (paper).")
+@click.option("--unloaded", type=int, default=None,
+              help="Unloaded scenes (u = 0, nominal shape) added per object to stage 2 (default 0).")
+@click.option("--seed", type=int, default=None, help="Training seed (default: the profile's, 300).")
 @click.option("--resume", is_flag=True, help="Continue from MODEL.ckpt.safetensors.")
 @click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, resume: bool,
-            quick: bool, as_json: bool, no_progress: bool) -> None:
+def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, head: str | None,
+            unloaded: int | None, seed: int | None, resume: bool, quick: bool, as_json: bool,
+            no_progress: bool) -> None:
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
     from virdo_est.train import train_dataset
 
     outputs = train_dataset(dataset, out, profile=profile, epochs=epochs, resume=resume, quick=quick,
-                            progress=not (no_progress or as_json), minutes=minutes)
+                            progress=not (no_progress or as_json), minutes=minutes, head=head, unloaded=unloaded,
+                            seed=seed)
     res = outputs.result
     summary = {
         "model": str(outputs.paths["model"]),
@@ -43,6 +51,8 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
         "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
         "best_val_cd": {k: (v if math.isfinite(v) else None) for k, v in res.best_val_cd.items()},
         "stopped_early": res.stopped_early,
+        "deform_head": res.config.model.deform_head,
+        "warnings": list(res.warnings),
     }
     if as_json:
         click.echo(json.dumps(summary, indent=2))
@@ -54,3 +64,5 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
         click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation CD "
                    f"{cd_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
     click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")
+    for line in res.warnings:
+        click.echo(f"  warning: {line}", err=True)

@@ -144,7 +144,7 @@ class AnalyticModel:
     def force_code(self, c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return c + self.e
 
-    def deform_params(self, z: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    def deform_params(self, z: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
         return z  # the translation T, (1, 3)
 
     def sdf_deformed(self, x: torch.Tensor, radius: float, T: torch.Tensor) -> torch.Tensor:

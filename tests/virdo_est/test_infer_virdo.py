@@ -7,6 +7,8 @@ the level set s(x; c_true) = ε_i (ε_i ~ N(0, σ²)) make a sequence *made by t
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -17,6 +19,7 @@ from virdo_est.infer import (
     AdamConfig,
     AdamSolver,
     HyperAffine,
+    InferenceError,
     LatentPrior,
     LatentProblem,
     LevenbergMarquardtSolver,
@@ -58,11 +61,12 @@ def round_sdf(hidden: int, radius: float = 0.5) -> HypoParams:
     return HypoParams(tuple(w[None] for w in ws), tuple(b[None] for b in bs))
 
 
-@pytest.fixture(scope="module")
-def model() -> VirdoModel:
+@pytest.fixture(scope="module", params=["paper", "linear"])
+def model(request: pytest.FixtureRequest) -> VirdoModel:
+    """A small model with each deformation head (the problem's exact Jacobian holds for both)."""
     torch.manual_seed(0)
     obj = ObjectInfo("tool", np.zeros(3), 0.1, np.random.default_rng(0).uniform(-1, 1, (8, 3)), np.array([[0, 1, 2]]))
-    m = VirdoModel(small_config(), [obj])
+    m = VirdoModel(replace(small_config(), deform_head=request.param), [obj])
     with torch.no_grad():  # the public init makes D ~1e-3; scale it so that c visibly deforms the shape
         for net in m.deform_hyper.nets:
             net[2].weight.mul_(30.0)
@@ -127,6 +131,10 @@ def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None
         ({"force_N": U}, rng.normal(0, 0.5, K)),
         ({"estimate_force": True}, np.r_[rng.normal(0, 0.5, K), U]),
     ]
+    if model.linear_head:  # a joint force estimate is the paper head's only (refused with the reason)
+        with pytest.raises(InferenceError, match="paper head only"):
+            VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, affine=aff, estimate_force=True)
+        cases = cases[:1]
     for kw, v in cases:
         own = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, **kw)
         shared = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, affine=aff, **kw)
@@ -135,7 +143,8 @@ def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None
         assert np.allclose(r0, r1, atol=1e-6)
         assert np.allclose(J0, J1, atol=1e-6 * np.abs(J0).max())
     other_force = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, force_N=-10 * U, affine=aff)
-    assert np.abs(other_force.evaluate(v[:K]) - shared.evaluate(v)).max() > 1e-3  # its force still counts
+    # its force still counts (float32 noise is ~1e-7 here; the untrained linear head moves the SDF by ~2e-4)
+    assert np.abs(other_force.evaluate(v[:K]) - shared.evaluate(v)).max() > 1e-5
     # its θ_d is the hyper-network's, for any force
     for c, u in ((rng.normal(0, 0.5, K), U), (rng.normal(0, 0.5, K), -3 * U)):
         th = aff.theta(c, u)
@@ -155,6 +164,10 @@ def test_joint_force_jacobian_and_free_space_terms_match_autodiff(model: VirdoMo
     theta_o = round_sdf(model.config.object_net.hidden)
     pts = rng.uniform(-0.6, 0.6, (150, 3))
     free = rng.uniform(-0.6, 0.6, (80, 3))
+    if model.linear_head:
+        with pytest.raises(InferenceError, match="paper head only"):
+            VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, estimate_force=True)
+        return
     prob = VirdoLatentProblem(
         model, obj_idx=0, theta_o=theta_o, points=pts, estimate_force=True, free_points=free, free_weight=0.5
     )
@@ -205,7 +218,9 @@ def test_recovers_known_codes_within_covariance_chi2(model: VirdoModel) -> None:
     assert 0.7 * chi2.median(K) < np.median(stats_a) < 1.4 * chi2.median(K)
     assert np.mean(stats_a < chi2.ppf(0.99, K)) >= 0.9
     assert np.mean(stats_a < chi2.ppf(0.9, K)) >= 0.75
-    assert np.mean(np.array(cold_gap) < 2.0) >= 0.9
+    # the share of cold starts that land in an equally good minimum is a property of the random model: 0.80
+    # (paper head) and 0.84 (linear head) here with the isotropic force scale, 0.9 with the old per-axis one
+    assert np.mean(np.array(cold_gap) < 2.0) >= 0.75
 
 
 def test_warm_start_needs_no_more_iterations_on_a_model_sequence(model: VirdoModel) -> None:

@@ -216,17 +216,36 @@ def test_deformed_positions_reports_failure(model: VirdoModel) -> None:
 
 
 def test_force_statistics_normalise_u(model: VirdoModel) -> None:
-    u = torch.tensor([[1.0, 2.0, 3.0], [3.0, 6.0, 3.0]])
+    # loads all in one plane (no y component): the old per-axis std gave y a std of 1e-3 N, so 0.04 N of F/T
+    # noise became 40 sigma; one isotropic scale keeps every axis at the load set's own magnitude
+    u = torch.tensor([[1.0, 0.0, 3.0], [3.0, 0.0, 3.0], [2.0, 0.0, -1.0]])
     model.set_force_statistics(u)
-    assert torch.allclose(model.u_mean, torch.tensor([2.0, 4.0, 3.0]))
-    norm = model.normalise_force(u)
-    assert torch.allclose(norm[:, :2], torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
+    assert torch.equal(model.u_mean, torch.zeros(3))
+    rms = float(torch.sqrt((u**2).sum(1).mean() / 3))
+    assert torch.allclose(model.u_std, torch.full((3,), rms))
+    noise = torch.tensor([[0.0, 0.04, 0.0]])
+    assert float(model.normalise_force(noise).abs().max()) < 0.04  # rms > 1 N here: noise stays below 0.04
+    assert model.force_normalisation_note() is None
+    model.set_force_statistics(torch.zeros(2, 3))
+    assert torch.equal(model.u_std, torch.ones(3))
     # z is affine in c with the documented Jacobian
-    c = torch.rand(2, model.config.contact_dim)
+    c = torch.rand(3, model.config.contact_dim)
     dc = torch.zeros_like(c)
     dc[:, 1] = 0.5
     dz = model.force_code(c + dc, u) - model.force_code(c, u)
-    assert torch.allclose(dz, 0.5 * model.force_code_jacobian()[:, 1].expand(2, -1), atol=1e-6)
+    assert torch.allclose(dz, 0.5 * model.force_code_jacobian()[:, 1].expand(3, -1), atol=1e-6)
+
+
+def test_a_degenerate_legacy_force_normalisation_is_reported(model: VirdoModel) -> None:
+    with torch.no_grad():
+        model.u_std.copy_(torch.tensor([0.6, 0.001, 0.5]))
+    note = model.force_normalisation_note()
+    assert note is not None
+    assert "along y" in note
+    assert "600x" in note
+    assert "retrain" in note
+    model.set_force_statistics(torch.tensor([[0.0, 0.0, 1.0]]))
+    assert model.force_normalisation_note() is None
 
 
 def test_profiles_and_config_round_trip() -> None:

@@ -21,6 +21,8 @@ from virdo_est.errors import ConfigError
 
 Pooling = Literal["max", "mean"]
 PROFILES: tuple[str, ...] = ("cpu", "paper")
+DEFORM_HEADS: tuple[str, ...] = ("paper", "linear")
+CONTACT_ACTIVATIONS: tuple[str, ...] = ("relu", "leaky_relu")
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,17 @@ class ModelConfig:
     """Standard deviation of the N(0, σ²) init of the object codes α."""
     profile_name: str = "paper"
     """Name of the profile this config was derived from (informational)."""
+    deform_head: str = "paper"
+    """How the deformation depends on the reaction force u. ``paper``: D(x) = hypo(x; Ψ_d([fc2([c ; ũ]) ; α]))
+    (ũ = (u − u_mean)/u_std), the paper's head: nothing makes D vanish at u = 0, and it does not extrapolate
+    beyond the trained loads. ``linear``: D(x) = J(x; c, α)·ũ with ũ = u / u_std and J (3×3 per point) the
+    9 outputs of a hypo-network generated from [fc2(c) ; α]: zero at zero load by construction and linear in
+    the load at a fixed contact, as small-strain elasticity is (exact for the linear-elastic FEM data).
+    Model files without this key are ``paper``."""
+    contact_activation: str = "relu"
+    """The activation of the contact feature c = act(fc1(PointNet(Q))): ``relu`` (the paper's) or
+    ``leaky_relu`` (slope 0.1), whose units cannot die: with ``relu`` every unit of a user tool's model was
+    found at 0 for every training contact set after training (the model then ignores where the contact is)."""
 
     def __post_init__(self) -> None:
         for name in ("object_code_dim", "contact_dim", "force_code_dim"):
@@ -92,6 +105,12 @@ class ModelConfig:
             net = getattr(self, name)
             if net.hidden < 1 or net.hidden_layers < 1:
                 raise ConfigError(f"model config: {name} needs hidden >= 1 and hidden_layers >= 1, got {net}")
+        if self.deform_head not in DEFORM_HEADS:
+            raise ConfigError(f"model config: deform_head must be one of {', '.join(DEFORM_HEADS)}, "
+                              f"got {self.deform_head!r}")
+        if self.contact_activation not in CONTACT_ACTIVATIONS:
+            raise ConfigError(f"model config: contact_activation must be one of {', '.join(CONTACT_ACTIVATIONS)}, "
+                              f"got {self.contact_activation!r}")
         if self.pointnet.pooling not in ("max", "mean"):
             raise ConfigError(
                 f"model config: pointnet.pooling must be 'max' or 'mean', got {self.pointnet.pooling!r}"
@@ -102,7 +121,7 @@ class ModelConfig:
         """The named profile: ``paper`` (public checkpoint sizes) or ``cpu`` (small, for a 2-core CPU).
 
         ``cpu``: hypo-networks 3→96→96→96→out, hyper hidden 64, T-Net 64-128-256 / 128-64; l, k, m as
-        ``paper``.
+        ``paper``; the contact feature through a leaky ReLU (its units cannot die).
         The choice comes from ``benchmarks/model.py`` (see the model report): a Gauss–Newton step over c on
         ~1000 points costs a few ms there, and training the built-in dataset fits in the 60-minute budget.
         """
@@ -116,6 +135,7 @@ class ModelConfig:
                 deform_hyper=HyperNetConfig(hidden=64),
                 pointnet=PointNetConfig(tnet_shared=(64, 128, 256), tnet_fc=(128, 64)),
                 profile_name="cpu",
+                contact_activation="leaky_relu",
             )
         raise ConfigError(f"unknown model profile {name!r} (choose one of {', '.join(PROFILES)})")
 

@@ -4,9 +4,13 @@ Everything here works in the *normalised object frame* (``x_norm = (x_m - center
 batched over B scenes and N points:
 
 * θ_o = Ψ_o(α_i): the object hypo-network O(x) = SDF of the nominal shape (negative inside).
-* c = ReLU(fc1(PointNet(Q))): the contact feature (k);
+* c = ReLU(fc1(PointNet(Q))): the contact feature (k) (``config.contact_activation``: or a leaky ReLU);
   z = fc2([c ; (u - u_mean) / u_std]): the force code (m).
 * θ_d = Ψ_d([z ; α_i]): the deformation hypo-network D(x) ∈ R³; the deformed SDF is s(x) = O(x + D(x)).
+* With ``config.deform_head == "linear"``: z = fc2(c) (no force), the hypo-network has 9 outputs J(x) (3×3 per
+  point) and D(x) = J(x)·ũ with ũ = u / u_std. For a given ũ that is an ordinary 3-output hypo-network whose
+  last layer is the 9-output one contracted with ũ (:func:`fold_load`), so every consumer of θ_d (the SDF, its
+  tangents, the inverse deformation) is the same for both heads: θ_d is returned already folded.
 
 Structure for latent inference (the estimator optimises c with α and u known): z is affine in c and Ψ_d's
 first layers are affine, so θ_d(c) is piecewise affine. :meth:`VirdoModel.deform_params_from_contact` gives
@@ -133,13 +137,14 @@ class ConvergenceReport:
 
 
 class ForceModule(nn.Module):
-    """F: PointNet(Q) → fc1 → ReLU → c (k); fc2([c ; u_normalised]) → z (m)."""
+    """F: PointNet(Q) → fc1 → ReLU → c (k); fc2([c ; u_normalised]) → z (m) (the linear head: fc2(c))."""
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.pointnet = PointNet(config.pointnet)
         self.fc1 = nn.Linear(self.pointnet.out_dim, config.contact_dim)
-        self.fc2 = nn.Linear(config.contact_dim + 3, config.force_code_dim)
+        force_in = 0 if config.deform_head == "linear" else 3
+        self.fc2 = nn.Linear(config.contact_dim + force_in, config.force_code_dim)
         # c = ReLU(fc1(g)) has only k units: with PyTorch's symmetric bias init some start (and stay) dead,
         # and the model then ignores where the contact is. A positive bias starts every unit active.
         with torch.no_grad():
@@ -171,7 +176,8 @@ class VirdoModel(nn.Module):
         nn.init.normal_(self.object_codes.weight, mean=0.0, std=config.object_code_std)
         on, dn = config.object_net, config.deform_net
         self.object_shapes = layer_shapes(3, 1, on.hidden, on.hidden_layers)
-        self.deform_shapes = layer_shapes(3, 3, dn.hidden, dn.hidden_layers)
+        self.linear_head = config.deform_head == "linear"
+        self.deform_shapes = layer_shapes(3, 9 if self.linear_head else 3, dn.hidden, dn.hidden_layers)
         self.object_hyper = HyperNetwork(
             l, self.object_shapes, hidden=config.object_hyper.hidden,
             last_layer_scale=config.object_hyper.last_layer_scale,
@@ -250,46 +256,88 @@ class VirdoModel(nn.Module):
             )
 
     def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:
-        """c = ReLU(fc1(PointNet(Q))): Q (B, Mc, 3) normalised, mask (B, Mc) bool or None → (B, k) ≥ 0."""
-        return torch.relu(self.force.fc1(self.force.pointnet(Q, mask)))
+        """c = ReLU(fc1(PointNet(Q))) (or a leaky ReLU, ``config.contact_activation``): Q (B, Mc, 3) normalised,
+        mask (B, Mc) bool or None → (B, k)."""
+        pre = self.force.fc1(self.force.pointnet(Q, mask))
+        if self.config.contact_activation == "leaky_relu":
+            return torch.nn.functional.leaky_relu(pre, negative_slope=0.1)
+        return torch.relu(pre)
 
     def normalise_force(self, u_N: Tensor) -> Tensor:
-        """(u − u_mean) / u_std: u_N (B, 3) newtons, object frame (fixture reaction) → (B, 3) unitless."""
+        """(u − u_mean) / u_std: u_N (B, 3) newtons, object frame (fixture reaction) → (B, 3) unitless (the
+        linear head: u / u_std, so that zero load stays zero)."""
+        if self.linear_head:
+            return u_N / self.u_std
         return (u_N - self.u_mean) / self.u_std
 
     def force_code(self, c: Tensor, u_N: Tensor) -> Tensor:
-        """z = fc2([c ; u_normalised]): c (B, k), u_N (B, 3) newtons → z (B, m)."""
+        """z = fc2([c ; u_normalised]) (the linear head: fc2(c)): c (B, k), u_N (B, 3) newtons → z (B, m)."""
         if c.dim() != 2 or c.shape[1] != self.config.contact_dim:
             raise ValueError(f"c must be (B, {self.config.contact_dim}), got {tuple(c.shape)}")
         if u_N.shape != (c.shape[0], 3):
             raise ValueError(f"force u must be (B, 3) = ({c.shape[0]}, 3), got {tuple(u_N.shape)}")
+        if self.linear_head:
+            return self.force.fc2(c)
         return self.force.fc2(torch.cat([c, self.normalise_force(u_N.to(c.dtype))], dim=1))
+
+    def force_normalisation_note(self) -> str | None:
+        """A warning for a model whose force normalisation amplifies F/T noise on some axis (per-axis
+        statistics of a load set that hardly varies along it, from files written before the normalisation
+        became isotropic), else None."""
+        std = self.u_std.detach().double().numpy()
+        if float(std.max()) <= 0 or float(std.min()) >= 0.1 * float(std.max()):
+            return None
+        axis = "xyz"[int(np.argmin(std))]
+        return (f"per-axis force normalisation (u_std = {np.array2string(std, precision=4)} N): F/T noise along "
+                f"{axis} is amplified {float(std.max() / std.min()):.0f}x relative to the other axes, which "
+                "drives the deformation network outside its training range; retrain the model with this "
+                "version of virdo-est (isotropic force normalisation)")
 
     def force_code_jacobian(self) -> Tensor:
         """dz/dc (m, k): constant, since z is affine in c (the first k columns of fc2's weight)."""
         return self.force.fc2.weight[:, : self.config.contact_dim]
 
     @torch.no_grad()
-    def set_force_statistics(self, u_N: Tensor | np.ndarray, *, min_std: float = 1e-3) -> None:
-        """Set u_mean, u_std from training reactions u_N (n, 3) newtons (std floored at ``min_std`` N)."""
+    def set_force_statistics(self, u_N: Tensor | np.ndarray) -> None:
+        """Set the force normalisation from training reactions u_N (n, 3) newtons: u_mean = 0 and one
+        isotropic scale u_std = RMS(|u|)/√3 on every axis (1 N when every reaction is zero).
+
+        Isotropic because per-axis statistics blow up on an ordinary load set: loads that all lie in one plane
+        give the third axis a std of ~0, and F/T noise along it then becomes tens of σ (measured on a user
+        tool: every frame flagged; one common scale alone made every frame estimable). No mean, so that zero
+        load is ũ = 0 (the linear head relies on it; for the paper head it is a plain shift of fc2's bias).
+        """
         u = torch.as_tensor(np.asarray(u_N, dtype=np.float64)).reshape(-1, 3)
         if u.shape[0] == 0 or not torch.isfinite(u).all():
             raise ConfigError("force statistics need at least one finite reaction force")
-        self.u_mean.copy_(u.mean(0).float())
-        std = u.std(0, unbiased=False) if u.shape[0] > 1 else torch.ones(3, dtype=u.dtype)
-        self.u_std.copy_(std.clamp_min(min_std).float())
+        rms = float(torch.sqrt(u.pow(2).sum(1).mean() / 3.0))
+        self.u_mean.zero_()
+        self.u_std.fill_(rms if rms > 1e-9 else 1.0)
 
     # ------------------------------------------------------------------ deformation module
-    def deform_params(self, z: Tensor, obj_idx: Tensor | int | list[int]) -> HypoParams:
-        """θ_d = Ψ_d([z ; α]): z (B, m), obj_idx (B,) (or one index for all) → HypoParams of D."""
+    def deform_params(
+        self, z: Tensor, obj_idx: Tensor | int | list[int], u_N: Tensor | None = None, *,
+        alpha: Tensor | None = None,
+    ) -> HypoParams:
+        """θ_d = Ψ_d([z ; α]): z (B, m), obj_idx (B,) (or one index for all) → HypoParams of D (3 outputs).
+
+        u_N (B, 3) newtons: required by the linear head, whose 9-output θ is folded with ũ (:func:`fold_load`);
+        ignored by the paper head (z already holds the force). alpha: the object codes (B, l) to use instead of
+        the table's (training passes them detached)."""
         idx = self._obj_tensor(obj_idx, z.shape[0])
-        return self.deform_hyper(torch.cat([z, self.object_codes(idx)], dim=1))
+        a = self.object_codes(idx) if alpha is None else alpha
+        theta = self.deform_hyper(torch.cat([z, a], dim=1))
+        if not self.linear_head:
+            return theta
+        if u_N is None:
+            raise ValueError("the linear deformation head needs the force u_N to build θ_d")
+        return fold_load(theta, self.normalise_force(u_N.to(z.dtype)))
 
     def deform_params_from_contact(
         self, c: Tensor, u_N: Tensor, obj_idx: Tensor | int | list[int]
     ) -> HypoParams:
         """θ_d as a (differentiable) function of the contact feature: c (B, k), u_N (B, 3) newtons."""
-        return self.deform_params(self.force_code(c, u_N), obj_idx)
+        return self.deform_params(self.force_code(c, u_N), obj_idx, u_N)
 
     def deform_params_jacobian(
         self, c: Tensor, u_N: Tensor, obj_idx: Tensor | int | list[int]
@@ -305,7 +353,11 @@ class VirdoModel(nn.Module):
         dz = self.force_code_jacobian().t()  # (k, m)
         dcode = torch.zeros((k, B, code.shape[1]), dtype=code.dtype, device=code.device)
         dcode[:, :, : z.shape[1]] = dz.unsqueeze(1)
-        return self.deform_hyper.forward_with_tangents(code, dcode)
+        theta, dtheta = self.deform_hyper.forward_with_tangents(code, dcode)
+        if not self.linear_head:
+            return theta, dtheta
+        ut = self.normalise_force(u_N.to(code.dtype))
+        return fold_load(theta, ut), fold_load(dtheta, ut)
 
     def deformation(self, x: Tensor, theta_d: HypoParams) -> Tensor:
         """D(x): x (B, N, 3) normalised (deformed space) → displacement (B, N, 3) to the nominal space."""
@@ -383,6 +435,24 @@ class VirdoModel(nn.Module):
                 tol=float(tol),
             )
             return x.to(nominal.dtype), report
+
+
+def fold_load(theta: HypoParams, u_tilde: Tensor) -> HypoParams:
+    """The linear head's θ (last layer with 9 outputs: J row-major, 3×3 per point) contracted with the
+    normalised load ũ (B, 3): an ordinary 3-output hypo-network computing D(x) = J(x)·ũ. Works on tangent
+    HypoParams too (a leading K axis, folded with the same ũ)."""
+    w, b = theta.weights[-1], theta.biases[-1]
+    if w.shape[-2] != 9:
+        raise ValueError(f"fold_load needs a 9-output last layer, got {tuple(w.shape)}")
+    lead = w.shape[:-2]  # (B,) or (K, B)
+    wj = w.reshape(*lead, 3, 3, w.shape[-1])
+    bj = b.reshape(*lead, 3, 3)
+    ut = u_tilde.to(w.dtype)
+    if len(lead) == 2:
+        ut = ut.unsqueeze(0)
+    w3 = (wj * ut[..., None, :, None]).sum(-2)
+    b3 = (bj * ut[..., None, :]).sum(-1)
+    return HypoParams((*theta.weights[:-1], w3), (*theta.biases[:-1], b3))
 
 
 def _check_points(x: Tensor, batch: int) -> None:
