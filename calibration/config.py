@@ -77,6 +77,9 @@ class CropSection:
     config: CropConfig = field(default_factory=CropConfig)
     exclude: tuple[CropBox, ...] = ()
     """Boxes in ``box.frame`` whose points are dropped (``[[crop.exclude]]``: ``center_m``, ``half_extent_m``)."""
+    exclude_fixture: bool = True
+    """``exclude_fixture = false`` turns off replay's default exclusion of the gripper's fixture box (the model
+    file's, in the object frame); the ``exclude`` boxes apply either way."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,7 @@ _FORMS = {
     "vec4": "a list of 4 numbers",
     "floats": "a list of numbers",
     "tables": "an array of tables",
+    "bool": "true or false",
 }
 
 
@@ -122,6 +126,8 @@ def _check(where: str, table: Any, schema: dict[str, tuple[str, bool]]) -> dict[
         ok: bool
         if kind == "tables":
             ok = isinstance(v, list) and all(isinstance(x, dict) for x in v)
+        elif kind == "bool":
+            ok = isinstance(v, bool)
         elif kind == "str":
             ok = isinstance(v, str)
         elif kind == "int":
@@ -185,6 +191,7 @@ _CROP = {
     "min_depth_m": ("float", False),
     "max_depth_m": ("float", False),
     "exclude": ("tables", False),
+    "exclude_fixture": ("bool", False),
 }
 _EXCLUDE = {"center_m": ("vec3", True), "half_extent_m": ("vec3", True)}  # fmt: skip
 _OBJECT = {
@@ -283,7 +290,8 @@ class CalibrationFile:
             for i, t in enumerate(r.pop("exclude", [])):
                 e = _check(f"crop.exclude[{i}]", t, _EXCLUDE)
                 excl.append(_rebuild(f"crop.exclude[{i}]", CropBox, frame=box.frame, **e))
-            crop = CropSection(box, _rebuild("crop", CropConfig, **r), tuple(excl))
+            fixture = bool(r.pop("exclude_fixture", True))
+            crop = CropSection(box, _rebuild("crop", CropConfig, **r), tuple(excl), fixture)
         if "object" in data:
             o = _check("object", data["object"], _OBJECT)
             T = _transform("object", o.pop("translation_m"), o.pop("quaternion_xyzw"))
@@ -326,6 +334,8 @@ class CalibrationFile:
                 "half_extent_m": _vec(c.box.half_extent_m),
                 **cfg,
             })  # fmt: skip
+            if not c.exclude_fixture:
+                out["crop"]["exclude_fixture"] = False
             if c.exclude:
                 out["crop"]["exclude"] = [
                     {"center_m": _vec(e.center_m), "half_extent_m": _vec(e.half_extent_m)} for e in c.exclude

@@ -272,6 +272,7 @@ def crop_object_cloud(
     T_out_box: RigidTransform | None = None,
     out_frame: str | None = None,
     exclude: Sequence[CropBox] = (),
+    exclude_out: Sequence[CropBox] = (),
     config: CropConfig | None = None,
     depth_scale_m: float | None = None,
 ) -> ObjectCloud:
@@ -281,7 +282,9 @@ def crop_object_cloud(
     (from TF, at the image's stamp); ``table`` in the camera frame (or None: no table removal); the result
     is in the box frame, or in another frame if ``T_out_box`` is given (e.g. gripper -> object, from the
     calibration file's ``[object]``; ``out_frame`` names it); ``depth_scale_m``: metres per unit of ``depth``
-    (None: ``config.depth_scale_m``, else by dtype).
+    (None: ``config.depth_scale_m``, else by dtype). Points inside an ``exclude`` box (box frame) or an
+    ``exclude_out`` box (output frame: e.g. the gripper's fixture in the object frame) are dropped before the
+    down-sampling and outlier filter.
     """
     cfg = config or CropConfig()
     frame = out_frame if out_frame is not None else box.frame
@@ -313,9 +316,14 @@ def crop_object_cloud(
     inside = box.contains(P_box)
     for ex in exclude:
         inside &= ~ex.contains(P_box)
+    if exclude_out:
+        P_out = P_box if T_out_box is None else T_out_box.apply(P_box)
+        for ex in exclude_out:
+            inside &= ~ex.contains(P_out)
     n_box = int(inside.sum())
     if n_box == 0:
-        return empty("no point in the crop box" + (" outside the excluded boxes" if exclude else ""), n_roi=n_roi)
+        excluded = bool(exclude) or bool(exclude_out)
+        return empty("no point in the crop box" + (" outside the excluded boxes" if excluded else ""), n_roi=n_roi)
     keep = inside
     if table is not None:
         keep = inside & (table.signed_distance(dp.points) > cfg.table_margin_m)

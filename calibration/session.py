@@ -52,6 +52,9 @@ class PreprocessConfig:
     """Voxel size of the table-plane estimate (m)."""
     table_seed: int = 0
     """RANSAC seed of the table estimate (reproducible runs)."""
+    exclude_object: tuple[CropBox, ...] = ()
+    """Boxes in the object frame whose points are dropped from every cloud (the gripper's fixture: replay fills
+    it from the model file), besides the ``[[crop.exclude]]`` boxes of the calibration file."""
 
 
 @dataclass
@@ -182,7 +185,7 @@ class SessionPreprocessor:
         return crop_object_cloud(
             img, intr, T_camera_box=T_cam_box, box=box, table=table, T_out_box=T_obj_box, out_frame=obj,
             exclude=self.calibration.crop.exclude if self.calibration.crop is not None else (),
-            config=self.crop_config, depth_scale_m=scale,
+            exclude_out=self.config.exclude_object, config=self.crop_config, depth_scale_m=scale,
         )  # fmt: skip
 
     def contact_wrench(self, wrench: Any, *, stamp_ns: int) -> ContactWrench:

@@ -89,6 +89,8 @@ class ReplayOptions:
     """Look for the sidecar next to the log when ``truth`` is None."""
     max_frames: int | None = None
     """Stop after this many frames (None: all)."""
+    exclude_fixture: bool = True
+    """Drop the points of the gripper's fixture region (the model file's fixture box) from every cloud."""
     crop_margin_m: float = 0.03
     """Margin around the nominal shape's bounding box of the default crop box (m); the deflection of the tool
     must stay inside it."""
@@ -189,6 +191,10 @@ class ReplayReport:
     options: dict[str, Any]
     evaluation_s: float = 0.0
     """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
+    crop_exclusion: str = ""
+    """What the default crop excluded (the gripper's fixture region), or why nothing."""
+    model_notes: list[str] = field(default_factory=list)
+    """Problems of the model file itself (``virdo_est.evaluate.model_notes``)."""
 
     @property
     def realtime_factor_after_start(self) -> float:
@@ -237,18 +243,31 @@ def default_crop_box(nominal_m: F64, *, frame: str, margin_m: float) -> CropBox:
     return CropBox.from_bounds(lo - pad, hi + pad, frame=frame)
 
 
-def default_exclusions(object_name: str, *, frame: str, margin_m: float = 0.01) -> tuple[CropBox, ...]:
-    """Regions of the crop box that hold the gripper, not the tool: for a built-in tool its fixture (the clamped
-    stretch of the handle) extended by ``margin_m`` along the handle; none for a user's tool (give
-    ``[[crop.exclude]]`` boxes in the calibration file)."""
-    from virdo_est.dataset.tools import BUILTIN_TOOLS
+def default_exclusions(
+    info: Any, *, frame: str, margin_m: float = 0.01, reach_m: float = 0.05
+) -> tuple[tuple[CropBox, ...], str]:
+    """The region that holds the gripper, not the tool, in the object frame, and a line saying where it came
+    from: the fixture box of the model file (``ObjectInfo.fixture_box_m``: the spec's ``[fixture]`` or the
+    built-in recipe's; for older model files of a built-in tool, the recipe's), as a slab across the whole
+    cross-section over the fixture's stretch of the handle, extended by ``margin_m`` towards the tip and by
+    ``margin_m + reach_m`` past the handle's end (the fingers and the flange). None when the model records no
+    fixture box (give ``[[crop.exclude]]`` boxes in the calibration file)."""
+    box = getattr(info, "fixture_box_m", None)
+    source = "the model file's fixture box"
+    if box is None:
+        from virdo_est.dataset.tools import BUILTIN_TOOLS
 
-    recipe = BUILTIN_TOOLS.get(object_name)
-    if recipe is None:
-        return ()
-    lo = np.asarray(recipe.fixture.lo, dtype=np.float64) - np.array([margin_m + 0.05, 0.0, 0.0])
-    hi = np.asarray(recipe.fixture.hi, dtype=np.float64) + np.array([margin_m, 0.0, 0.0])
-    return (CropBox.from_bounds(lo, hi, frame=frame),)
+        recipe = BUILTIN_TOOLS.get(getattr(info, "name", ""))
+        if recipe is None:
+            return (), "none (the model file records no fixture box; add [[crop.exclude]] boxes)"
+        box = [*recipe.fixture.lo, *recipe.fixture.hi]
+        source = "the built-in recipe's fixture box"
+    box = np.asarray(box, dtype=np.float64)
+    big = 10.0  # m: across the whole crop box
+    lo = np.array([box[0] - margin_m - reach_m, -big, -big])
+    hi = np.array([box[3] + margin_m, big, big])
+    return ((CropBox.from_bounds(lo, hi, frame=frame),),
+            f"gripper excluded: x in [{lo[0]:.3f}, {hi[0]:.3f}] m of frame {frame!r} ({source})")
 
 
 TARE_READ_NS = (3_000_000_000, 30_000_000_000)
@@ -577,6 +596,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     from replay.topics import select_topics
     from virdo_est.estimator import Estimator, EstimatorConfig
     from virdo_est.model.io import load_model
+    from virdo_est.model.virdo import model_notes
 
     opts = options
     log = log_path
@@ -610,12 +630,16 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     calib_file = calib or CalibrationFile()
     if calib_file.crop is None:
         calib_file = calib_file.with_section(
-            crop=CropSection(
-                box=default_crop_box(nominal_m, frame=object_frame, margin_m=opts.crop_margin_m),
-                exclude=default_exclusions(obj_name, frame=object_frame),
-            )
+            crop=CropSection(box=default_crop_box(nominal_m, frame=object_frame, margin_m=opts.crop_margin_m))
         )
-    pre_config = PreprocessConfig(object_frame=object_frame)
+    fixture_boxes: tuple[CropBox, ...] = ()
+    if not opts.exclude_fixture:
+        exclusion_note = "off (--no-fixture-exclusion)"
+    elif calib_file.crop is not None and not calib_file.crop.exclude_fixture:
+        exclusion_note = "off ([crop] exclude_fixture = false)"
+    else:
+        fixture_boxes, exclusion_note = default_exclusions(info, frame=object_frame)
+    pre_config = PreprocessConfig(object_frame=object_frame, exclude_object=fixture_boxes)
 
     results: list[FrameResult] = []
     with open_log(log) as source:
@@ -762,6 +786,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         model=str(opts.model),
         smooth=opts.smooth,
         tare=tare_note,
+        crop_exclusion=exclusion_note,
+        model_notes=model_notes(model),
         topics=selection.as_dict(),
         flags={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
         accuracy=accuracy,

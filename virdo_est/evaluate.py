@@ -182,6 +182,44 @@ class ShapeResult:
 
 
 @dataclass(frozen=True)
+class TipDeflection:
+    """One BC's tip (the surface node farthest along +x of the nominal shape), metres, object frame.
+
+    ``true_m``: the FEM's tip deflection (3,); ``model_m``: the model's (nominal tip mapped through
+    ``deformed_positions`` with the BC's contact set and force); ``rest_m``: the model's with the same
+    contact set at zero force (the bend at rest; 0 for an elastic tool)."""
+
+    object: str
+    bc: int
+    true_m: np.ndarray
+    model_m: np.ndarray
+    rest_m: np.ndarray
+
+    @property
+    def error_m(self) -> float:
+        return float(np.linalg.norm(self.model_m - self.true_m))
+
+
+def summarise_deflections(items: Sequence[TipDeflection]) -> dict[str, float]:
+    """Means over ``items`` in mm: ``tip_error_mm``, ``tip_true_mm`` (|true tip deflection|),
+    ``tip_error_frac`` (mean error / mean true deflection: a ratio of means, robust to BCs that barely move the
+    tip), ``bend_at_rest_mm`` (mean |model tip deflection at zero force|) and ``bend_at_rest_max_mm``."""
+    if not items:
+        return {}
+    err = np.array([d.error_m for d in items]) * 1e3
+    true = np.array([float(np.linalg.norm(d.true_m)) for d in items]) * 1e3
+    rest = np.array([float(np.linalg.norm(d.rest_m)) for d in items]) * 1e3
+    return {
+        "bcs": float(len(items)),
+        "tip_error_mm": float(err.mean()),
+        "tip_true_mm": float(true.mean()),
+        "tip_error_frac": float(err.mean() / true.mean()) if true.mean() > 0 else math.nan,
+        "bend_at_rest_mm": float(rest.mean()),
+        "bend_at_rest_max_mm": float(rest.max()),
+    }
+
+
+@dataclass(frozen=True)
 class EvaluationResult:
     """What :func:`evaluate` returns; :meth:`to_json_dict` gives the issue's JSON layout."""
 
@@ -197,6 +235,18 @@ class EvaluationResult:
     seconds: float
     """Total wall time."""
     config: EvaluateConfig
+    deflections: tuple[TipDeflection, ...] = ()
+    """Tip deflection of each BC of the split: the model's against the FEM's, and the model's bend at zero load."""
+    notes: tuple[str, ...] = ()
+    """Problems of the model itself (degenerate force normalisation or contact-feature statistics)."""
+
+    def deflection_summary(self) -> dict[str, Any]:
+        """``{"overall": {...}, "per_object": {name: {...}}}`` of :func:`summarise_deflections`."""
+        per: dict[str, list[TipDeflection]] = {}
+        for d in self.deflections:
+            per.setdefault(d.object, []).append(d)
+        return {"overall": summarise_deflections(self.deflections),
+                "per_object": {k: summarise_deflections(v) for k, v in per.items()}}
 
     @property
     def n_no_surface(self) -> int:
@@ -219,6 +269,8 @@ class EvaluationResult:
             },
             "seconds": round(self.seconds, 3),
             "config": _config_dict(self.config),
+            "deflection": self.deflection_summary(),
+            "model_notes": list(self.notes),
         }
 
     def table(self) -> str:
@@ -236,6 +288,15 @@ class EvaluationResult:
             row = f"{name:<16}" + "".join(_fmt(d[c], 1e3, 14) for c in cols)
             row += _fmt(d.get("correspondence_err_m"), 1e3, 10)
             lines.append(row)
+        summ = self.deflection_summary()
+        if summ["overall"]:
+            lines.append(f"{'tip deflection':<16}{'error mm':>10}{'true mm':>10}{'error %':>10}{'rest mm':>10}"
+                         f"{'rest max':>10}")
+            for name, d in (("all", summ["overall"]), *sorted(summ["per_object"].items())):
+                lines.append(f"{name:<16}{d['tip_error_mm']:>10.3f}{d['tip_true_mm']:>10.3f}"
+                             f"{100 * d['tip_error_frac']:>10.1f}{d['bend_at_rest_mm']:>10.3f}"
+                             f"{d['bend_at_rest_max_mm']:>10.3f}")
+        lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
 
@@ -339,17 +400,21 @@ def _deform_params(
     *,
     z: torch.Tensor | None = None,
     u: torch.Tensor | None = None,
+    arrays_rest: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[HypoParams, torch.Tensor, torch.Tensor]:
     """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m) and force u
-    (1, 3) N); also returns z and u."""
+    (1, 3) N; or, with ``arrays_rest``, from that BC's contact set at zero force); also returns z and u."""
     import torch
 
     with torch.no_grad():
         if z is None or u is None:
-            Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
+            src = arrays if arrays_rest is None else arrays_rest
+            Q = _array(src, "contact_points", where, ndim=2, shape_tail=(3,))
             if len(Q) == 0:
                 raise DatasetError(f"{where}: contact_points is empty")
-            u_np = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
+            u_np = _array(src, "reaction_N", where, shape_tail=(3,)).reshape(3)
+            if arrays_rest is not None:
+                u_np = np.zeros(3)
             Qt = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32)).unsqueeze(0)
             u = torch.from_numpy(u_np.astype(np.float32)).unsqueeze(0)
             z = model.force_code(model.contact_feature(Qt, None), u)
@@ -434,6 +499,8 @@ def evaluate(
     """
     import torch
 
+    from virdo_est.model.virdo import model_notes
+
     if split not in ("train", "test"):
         raise ConfigError(f"evaluate: split must be 'train' or 'test', got {split!r}")
     cfg = config or EvaluateConfig()
@@ -467,6 +534,7 @@ def evaluate(
     bar = tqdm(total=len(chosen) + len(split_bcs), desc=f"evaluate {split}", unit="shape", disable=not progress)
     per_object: list[ShapeResult] = []
     per_bc: list[ShapeResult] = []
+    deflections: list[TipDeflection] = []
     with torch.no_grad():
         nominal_nodes: dict[str, np.ndarray] = {}
         theta_o_of: dict[str, HypoParams] = {}
@@ -515,6 +583,20 @@ def evaluate(
                     "(the node correspondence needs the same nodes in the same order)"
                 )
 
+            tip = int(np.argmax(nodes_nom[:, 0]))
+            tip_t = torch.from_numpy(np.ascontiguousarray(nodes_nom[tip : tip + 1], dtype=np.float32))[None]
+            tip_model, _ = model.deformed_positions(tip_t, theta_d, tol=cfg.correspondence_tol,
+                                                    max_iter=cfg.correspondence_max_iter)
+            theta_rest, _, _ = _deform_params(model, {}, idx, where, z=None, u=None, arrays_rest=arrays)
+            tip_rest, _ = model.deformed_positions(tip_t, theta_rest, tol=cfg.correspondence_tol,
+                                                   max_iter=cfg.correspondence_max_iter)
+            sc = float(obj.scale_m)
+            deflections.append(TipDeflection(
+                object=obj.name, bc=int(bc.bc), true_m=(nodes_def[tip] - nodes_nom[tip]).astype(np.float64) * sc,
+                model_m=(tip_model[0, 0] - tip_t[0, 0]).double().numpy() * sc,
+                rest_m=(tip_rest[0, 0] - tip_t[0, 0]).double().numpy() * sc,
+            ))
+
             def corr(
                 th_d: HypoParams = theta_d, nom: np.ndarray = nodes_nom, true: np.ndarray = nodes_def
             ) -> tuple[float, int]:
@@ -551,6 +633,8 @@ def evaluate(
         per_object=tuple(per_object),
         seconds=time.perf_counter() - t_start,
         config=cfg,
+        deflections=tuple(deflections),
+        notes=tuple(model_notes(model)),
     )
 
 

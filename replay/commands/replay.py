@@ -22,7 +22,9 @@ def _summary_table(report: object) -> str:
         f"{report.realtime_factor_after_start:.2f}x after the {report.stage_s.get('start', 0.0):.1f} s start-up)",
         "stages (s)        " + ", ".join(f"{k} {v:.2f}" for k, v in report.stage_s.items()),
         f"F/T compensation  {report.tare}",
+        f"crop              {report.crop_exclusion}",
     ]
+    lines += [f"model note        {n}" for n in report.model_notes]
     if report.flags:
         lines.append("flags             " + ", ".join(f"{k}: {v}" for k, v in sorted(report.flags.items())))
     if report.accuracy is not None:
@@ -55,6 +57,9 @@ def _summary_table(report: object) -> str:
 @click.option("--json", "json_report", type=click.Path(dir_okay=False, path_type=Path), help="JSON report.")
 @click.option("--png", "png_report", type=click.Path(dir_okay=False, path_type=Path), help="PNG report.")
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
+@click.option("--no-fixture-exclusion", is_flag=True,
+              help="Keep the points of the gripper's fixture region (excluded by default: the model file's "
+                   "fixture box).")
 @click.option("--depth-topic")
 @click.option("--camera-info-topic")
 @click.option("--wrench-topic")
@@ -80,6 +85,7 @@ def command(
     json_report: Path | None,
     png_report: Path | None,
     max_frames: int | None,
+    no_fixture_exclusion: bool,
     depth_topic: str | None,
     camera_info_topic: str | None,
     wrench_topic: str | None,
@@ -112,6 +118,7 @@ def command(
         truth=truth,
         use_truth=not no_truth,
         max_frames=max_frames,
+        exclude_fixture=not no_fixture_exclusion,
         progress=not quiet,
         threads=threads,
     )

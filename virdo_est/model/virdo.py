@@ -437,6 +437,23 @@ class VirdoModel(nn.Module):
             return x.to(nominal.dtype), report
 
 
+def model_notes(model: VirdoModel) -> list[str]:
+    """What is wrong with a model file itself, one line each: a force normalisation that amplifies F/T noise
+    (legacy per-axis statistics), an object whose contact features carry no information (every unit's std 0
+    over its training BCs: dead ReLU units)."""
+    notes = []
+    note = model.force_normalisation_note()
+    if note:
+        notes.append(note)
+    for obj in model.objects:
+        if obj.code_std is not None and float(np.max(obj.code_std)) <= 1e-9:
+            notes.append(f"object {obj.name!r}: its contact features are constant over its training BCs "
+                         f"(code_std = 0, code_mean = {np.array2string(np.asarray(obj.code_mean), precision=3)}): "
+                         "the model ignores where the contact is and the estimator's prior on c has zero width; "
+                         "retrain it with this version (leaky contact activation)")
+    return notes
+
+
 def fold_load(theta: HypoParams, u_tilde: Tensor) -> HypoParams:
     """The linear head's θ (last layer with 9 outputs: J row-major, 3×3 per point) contracted with the
     normalised load ũ (B, 3): an ordinary 3-output hypo-network computing D(x) = J(x)·ũ. Works on tangent
