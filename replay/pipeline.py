@@ -463,12 +463,19 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         true_d = z["deflection_m"]
         nominal = np.asarray(z["nominal_vertices_m"], dtype=np.float64)
         tip = int(z["tip_vertex"])
+        loaded = np.asarray(z["frame_loaded"], dtype=bool) if "frame_loaded" in z.files else None
+        true_faces = np.asarray(z["faces"], dtype=np.int64) if "faces" in z.files else None
+        true_mesh_v = z["vertices_m"]
     by_time = {int(t): i for i, t in enumerate(log_times) if written is None or written[i]}
     cds: list[float] = []
     derr: list[float] = []
     terr: list[float] = []
     tip_true: list[float] = []
     nn: NDArray[np.int64] | None = None
+    surf_sq: list[float] = []
+    nominal_sq: list[float] = []
+    is_loaded: list[bool] = []
+    tip_est: list[float] = []
     n_flagged = 0
     for r in results:
         est = r.estimate
@@ -493,6 +500,14 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         derr.append(float(np.linalg.norm(ed - td, axis=1).mean()))
         terr.append(float(np.linalg.norm(ed[tip] - td[tip])))
         tip_true.append(float(np.linalg.norm(td[tip])))
+        # the estimated surface's distance to the true surface (its triangles), and the undeformed shape's
+        if true_faces is not None:
+            d_est, d_nom = _distances_to_mesh(np.asarray(true_mesh_v[i], np.float64), true_faces,
+                                              verts, verts - np.asarray(est.deflection_m, dtype=np.float64))
+            surf_sq.append(float(np.mean(d_est**2)))
+            nominal_sq.append(float(np.mean(d_nom**2)))
+        is_loaded.append(True if loaded is None else bool(loaded[i]))
+        tip_est.append(float(np.linalg.norm(np.asarray(est.tip_deflection_m, dtype=np.float64))))
     if not cds:
         raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
     return {
@@ -503,7 +518,45 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         "deflection_err_m_mean": float(np.mean(derr)),
         "tip_deflection_err_m_mean": float(np.mean(terr)),
         "tip_deflection_m_mean": float(np.mean(tip_true)),
+        **_deflection_accuracy(terr=np.array(terr), tip_true=np.array(tip_true), tip_est=np.array(tip_est),
+                               loaded=np.array(is_loaded), surf_sq=np.array(surf_sq),
+                               nominal_sq=np.array(nominal_sq)),
     }
+
+
+def _deflection_accuracy(
+    *, terr: F64, tip_true: F64, tip_est: F64, loaded: NDArray[np.bool_], surf_sq: F64, nominal_sq: F64
+) -> dict[str, float]:
+    """The figures a user reads, per frame arrays in metres: over loaded frames the tip error and its
+    fraction of the true tip deflection (a ratio of means); over unloaded frames the mean estimated tip
+    deflection (the bend at rest, 0 for an elastic tool); the RMS distance of the estimated mesh's vertices to
+    the true deformed mesh's triangles, and of the undeformed mesh's vertices (what assuming no deformation
+    would give). NaN where no frame."""
+    nan = float("nan")
+    on = loaded
+    off = ~loaded
+    return {
+        "frames_loaded": float(on.sum()),
+        "tip_deflection_err_m_loaded": float(terr[on].mean()) if on.any() else nan,
+        "tip_deflection_m_loaded": float(tip_true[on].mean()) if on.any() else nan,
+        "tip_deflection_err_frac": float(terr[on].mean() / tip_true[on].mean())
+        if on.any() and tip_true[on].mean() > 0 else nan,
+        "bend_at_rest_m_mean": float(tip_est[off].mean()) if off.any() else nan,
+        "surface_err_m_rms": float(np.sqrt(surf_sq.mean())) if len(surf_sq) else nan,
+        "nominal_surface_err_m_rms": float(np.sqrt(nominal_sq.mean())) if len(nominal_sq) else nan,
+    }
+
+
+def _distances_to_mesh(V: F64, F: NDArray[np.int64], *points: F64) -> list[F64]:
+    """Exact point-to-triangle distances (m) of each point set (N, 3) to the mesh (V, F) (open3d's
+    RaycastingScene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(F, np.uint32)))
+    return [scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(p, np.float32))).numpy().astype(np.float64)
+            for p in points]
 
 
 # ---------------------------------------------------------------------------------------------------------

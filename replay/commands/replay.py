@@ -34,6 +34,12 @@ def _summary_table(report: object) -> str:
             f"{a['deflection_err_m_mean'] * 1e3:.2f} mm, tip error {a['tip_deflection_err_m_mean'] * 1e3:.2f} mm "
             f"(true tip deflection {a['tip_deflection_m_mean'] * 1e3:.1f} mm on average)"
         )
+        lines.append(
+            f"deflections       tip error {100 * a['tip_deflection_err_frac']:.0f} % of the true tip deflection "
+            f"over {a['frames_loaded']:.0f} loaded frames, bend at rest {a['bend_at_rest_m_mean'] * 1e3:.2f} mm "
+            f"(mean estimated tip deflection, unloaded frames), surface error "
+            f"{a['surface_err_m_rms'] * 1e3:.2f} mm RMS (undeformed shape: {a['nominal_surface_err_m_rms'] * 1e3:.2f})"
+        )
     for k, v in report.outputs.items():
         lines.append(f"{k:<17} {v}")
     return "\n".join(lines)
