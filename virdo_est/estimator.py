@@ -386,6 +386,9 @@ class Estimator:
             raise EstimatorError(str(exc)) from None
         self.info: ObjectInfo = model.objects[self.obj_idx]
         self.k = model.config.contact_dim
+        if model.linear_head and self.config.force.missing == "estimate":
+            raise EstimatorError("force.missing = 'estimate' (the force estimated jointly with c) needs the paper "
+                                 "deformation head; this model has the linear head: use missing = 'hold'")
         with torch.no_grad():
             self.theta_o: HypoParams = model.object_params([self.obj_idx]).detach()
             self._affine = HyperAffine.of(model, self.obj_idx)  # Ψ_d's first layers, affine in (c, u)

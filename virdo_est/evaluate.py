@@ -400,21 +400,17 @@ def _deform_params(
     *,
     z: torch.Tensor | None = None,
     u: torch.Tensor | None = None,
-    arrays_rest: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[HypoParams, torch.Tensor, torch.Tensor]:
     """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m) and force u
-    (1, 3) N; or, with ``arrays_rest``, from that BC's contact set at zero force); also returns z and u."""
+    (1, 3) N); also returns z and u."""
     import torch
 
     with torch.no_grad():
         if z is None or u is None:
-            src = arrays if arrays_rest is None else arrays_rest
-            Q = _array(src, "contact_points", where, ndim=2, shape_tail=(3,))
+            Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
             if len(Q) == 0:
                 raise DatasetError(f"{where}: contact_points is empty")
-            u_np = _array(src, "reaction_N", where, shape_tail=(3,)).reshape(3)
-            if arrays_rest is not None:
-                u_np = np.zeros(3)
+            u_np = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
             Qt = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32)).unsqueeze(0)
             u = torch.from_numpy(u_np.astype(np.float32)).unsqueeze(0)
             z = model.force_code(model.contact_feature(Qt, None), u)
@@ -583,19 +579,9 @@ def evaluate(
                     "(the node correspondence needs the same nodes in the same order)"
                 )
 
-            tip = int(np.argmax(nodes_nom[:, 0]))
-            tip_t = torch.from_numpy(np.ascontiguousarray(nodes_nom[tip : tip + 1], dtype=np.float32))[None]
-            tip_model, _ = model.deformed_positions(tip_t, theta_d, tol=cfg.correspondence_tol,
-                                                    max_iter=cfg.correspondence_max_iter)
-            theta_rest, _, _ = _deform_params(model, {}, idx, where, z=None, u=None, arrays_rest=arrays)
-            tip_rest, _ = model.deformed_positions(tip_t, theta_rest, tol=cfg.correspondence_tol,
-                                                   max_iter=cfg.correspondence_max_iter)
-            sc = float(obj.scale_m)
-            deflections.append(TipDeflection(
-                object=obj.name, bc=int(bc.bc), true_m=(nodes_def[tip] - nodes_nom[tip]).astype(np.float64) * sc,
-                model_m=(tip_model[0, 0] - tip_t[0, 0]).double().numpy() * sc,
-                rest_m=(tip_rest[0, 0] - tip_t[0, 0]).double().numpy() * sc,
-            ))
+            deflections.append(_tip_deflection(model, idx, arrays, nodes_nom=nodes_nom, nodes_def=nodes_def,
+                                               name=obj.name, bc=int(bc.bc), scale_m=float(obj.scale_m),
+                                               where=where, cfg=cfg))
 
             def corr(
                 th_d: HypoParams = theta_d, nom: np.ndarray = nodes_nom, true: np.ndarray = nodes_def
@@ -636,6 +622,70 @@ def evaluate(
         deflections=tuple(deflections),
         notes=tuple(model_notes(model)),
     )
+
+
+def _tip_deflection(
+    model: VirdoModel, idx: int, arrays: Mapping[str, np.ndarray], *, nodes_nom: np.ndarray,
+    nodes_def: np.ndarray, name: str, bc: int, scale_m: float, where: str, cfg: EvaluateConfig,
+    force_scale: float = 1.0,
+) -> TipDeflection:
+    """The tip (nominal surface node farthest along +x) of one BC: the FEM's deflection (× ``force_scale``),
+    the model's with the BC's contact set and ``force_scale`` × its reaction, and the model's at zero force,
+    metres."""
+    import torch
+
+    Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
+    if len(Q) == 0:
+        raise DatasetError(f"{where}: contact_points is empty")
+    u = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(1, 3) * force_scale
+    tip = int(np.argmax(nodes_nom[:, 0]))
+    tip_t = torch.from_numpy(np.ascontiguousarray(nodes_nom[tip : tip + 1], dtype=np.float32))[None]
+    moved = []
+    with torch.no_grad():
+        c = model.contact_feature(torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))[None], None)
+        for force in (u, np.zeros((1, 3))):
+            theta = model.deform_params_from_contact(c, torch.from_numpy(force.astype(np.float32)), [idx])
+            x, _ = model.deformed_positions(tip_t, theta, tol=cfg.correspondence_tol,
+                                            max_iter=cfg.correspondence_max_iter)
+            moved.append((x[0, 0] - tip_t[0, 0]).double().numpy() * scale_m)
+    return TipDeflection(
+        object=name, bc=bc, true_m=(nodes_def[tip] - nodes_nom[tip]).astype(np.float64) * scale_m * force_scale,
+        model_m=moved[0], rest_m=moved[1],
+    )
+
+
+def tip_deflections(
+    model: VirdoModel | str | os.PathLike[str],
+    dataset: DatasetLike | str | os.PathLike[str],
+    split: Split = "test",
+    *,
+    force_scale: float = 1.0,
+    config: EvaluateConfig | None = None,
+) -> list[TipDeflection]:
+    """The tip deflections of every BC of ``split`` without the SDF reconstructions of :func:`evaluate`
+    (seconds, not minutes). ``force_scale``: the model is given that multiple of each BC's reaction and the
+    truth is scaled by the same factor — exact for the linear-elastic FEM datasets (``nonlinear = "linear"``),
+    so a factor above the largest trained load tests extrapolation against the FEM."""
+    cfg = config or EvaluateConfig()
+    model, ds = _load_inputs(model, dataset)
+    model.eval()
+    out = []
+    nominal: dict[str, np.ndarray] = {}
+    for bc in ds.bcs:
+        if bc.split != split:
+            continue
+        obj = next(o for o in ds.objects if o.name == bc.object)
+        idx = _model_index(model, obj.name)
+        if obj.name not in nominal:
+            nominal[obj.name] = _array(obj.nominal(), "surface_nodes", f"dataset object {obj.name!r} nominal.npz",
+                                       ndim=2, shape_tail=(3,))
+        where = f"dataset object {obj.name!r} bc {bc.bc}"
+        arrays = bc.arrays()
+        nodes_def = _array(arrays, "surface_nodes", where, ndim=2, shape_tail=(3,))
+        out.append(_tip_deflection(model, idx, arrays, nodes_nom=nominal[obj.name], nodes_def=nodes_def,
+                                   name=obj.name, bc=int(bc.bc), scale_m=float(obj.scale_m), where=where, cfg=cfg,
+                                   force_scale=force_scale))
+    return out
 
 
 def write_json(path: str | os.PathLike[str], data: Any) -> Path:
