@@ -201,17 +201,27 @@ def main(argv: list[str] | None = None) -> int:
         for vname, outs in runs.items():
             cds = []
             tips = []
+            true_tips = []
+            rest = []  # estimated tip deflection of the unloaded frames (the sequence starts at the nominal shape)
             for e, f, ts in zip(outs, seq, truth_samples, strict=True):
                 es = info.to_normalised(_sample_surface(e.vertices_m, e.faces, 4000, srng))
                 cds.append(chamfer_distance(es, ts))
                 true_tip = f.truth_vertices_m[tip_ds] - nominal_ds[tip_ds]
                 tips.append(1e3 * float(np.linalg.norm(e.tip_deflection_m - true_tip)))
+                true_tips.append(1e3 * float(np.linalg.norm(true_tip)))
+                if float(np.linalg.norm(np.asarray(f.force_N))) < 1e-9:
+                    rest.append(1e3 * float(np.linalg.norm(e.tip_deflection_m)))
+            loaded = np.array(true_tips) > 0.0
             solve = np.array([e.solve_time_s for e in outs]) * 1e3
             step = np.array(step_times[vname]) * 1e3
             r = {
                 "cd_x1e3": 1e3 * float(np.mean(cds)),
                 "tip_err_mm": float(np.mean(tips)),
                 "tip_err_mm_p95": float(np.percentile(tips, 95)),
+                "tip_true_mm": float(np.mean(true_tips)),
+                "tip_err_frac": float(np.mean(np.array(tips)[loaded]) / np.mean(np.array(true_tips)[loaded]))
+                if loaded.any() else float("nan"),
+                "bend_at_rest_mm": float(np.mean(rest)) if rest else float("nan"),
                 "solve_ms_median": float(np.median(solve)),
                 "solve_ms_p95": float(np.percentile(solve, 95)),
                 "solve_fps": float(1e3 / max(np.median(solve), 1e-9)),
@@ -226,17 +236,19 @@ def main(argv: list[str] | None = None) -> int:
         per_obj[name] = results
         print(f"\n== {name}: {len(seq)} frames, BCs {bcs}, {results['mean_points']:.0f} points/frame, "
               f"nominal-shape CD×1e3 {results['cd_nominal_x1e3']:.3f}")
-        print(f"{'variant':18s} {'CD×1e3':>8s} {'tip mm':>7s} {'solve ms':>9s} {'p95':>7s} {'fps':>7s} "
-              f"{'step ms':>8s} {'iters':>6s} {'flag':>5s}")
+        print(f"{'variant':18s} {'CD×1e3':>8s} {'tip mm':>7s} {'tip %':>6s} {'rest mm':>7s} {'solve ms':>9s} "
+              f"{'p95':>7s} {'fps':>7s} {'step ms':>8s} {'iters':>6s} {'flag':>5s}")
         for vname in runs:
             r = results[vname]
-            print(f"{vname:18s} {r['cd_x1e3']:8.3f} {r['tip_err_mm']:7.2f} {r['solve_ms_median']:9.2f} "
+            print(f"{vname:18s} {r['cd_x1e3']:8.3f} {r['tip_err_mm']:7.2f} {100 * r['tip_err_frac']:6.1f} "
+                  f"{r['bend_at_rest_mm']:7.2f} {r['solve_ms_median']:9.2f} "
                   f"{r['solve_ms_p95']:7.2f} {r['solve_fps']:7.1f} {r['step_ms_median']:8.1f} "
                   f"{r['iterations_mean']:6.2f} {r['flagged']:5d}")
     mean = {v: {k: float(np.mean(x)) for k, x in d.items()} for v, d in agg.items()}
     print(f"\n== all objects ({len(names)}), means")
     for vname, r in mean.items():
-        print(f"{vname:18s} CD×1e3 {r['cd_x1e3']:.3f}  tip {r['tip_err_mm']:.2f} mm  "
+        print(f"{vname:18s} CD×1e3 {r['cd_x1e3']:.3f}  tip {r['tip_err_mm']:.2f} mm ({100 * r['tip_err_frac']:.1f} % "
+              f"of {r['tip_true_mm']:.1f})  rest {r['bend_at_rest_mm']:.2f} mm  "
               f"solve {r['solve_ms_median']:.2f} ms (p95 {r['solve_ms_p95']:.2f})  {r['solve_fps']:.0f} fps  "
               f"step {r['step_ms_median']:.1f} ms")
     ratios: dict[str, float] = {}
