@@ -182,6 +182,44 @@ class ShapeResult:
 
 
 @dataclass(frozen=True)
+class TipDeflection:
+    """One BC's tip (the surface node farthest along +x of the nominal shape), metres, object frame.
+
+    ``true_m``: the FEM's tip deflection (3,); ``model_m``: the model's (nominal tip mapped through
+    ``deformed_positions`` with the BC's contact set and force); ``rest_m``: the model's with the same
+    contact set at zero force (the bend at rest; 0 for an elastic tool)."""
+
+    object: str
+    bc: int
+    true_m: np.ndarray
+    model_m: np.ndarray
+    rest_m: np.ndarray
+
+    @property
+    def error_m(self) -> float:
+        return float(np.linalg.norm(self.model_m - self.true_m))
+
+
+def summarise_deflections(items: Sequence[TipDeflection]) -> dict[str, float]:
+    """Means over ``items`` in mm: ``tip_error_mm``, ``tip_true_mm`` (|true tip deflection|),
+    ``tip_error_frac`` (mean error / mean true deflection: a ratio of means, robust to BCs that barely move the
+    tip), ``bend_at_rest_mm`` (mean |model tip deflection at zero force|) and ``bend_at_rest_max_mm``."""
+    if not items:
+        return {}
+    err = np.array([d.error_m for d in items]) * 1e3
+    true = np.array([float(np.linalg.norm(d.true_m)) for d in items]) * 1e3
+    rest = np.array([float(np.linalg.norm(d.rest_m)) for d in items]) * 1e3
+    return {
+        "bcs": float(len(items)),
+        "tip_error_mm": float(err.mean()),
+        "tip_true_mm": float(true.mean()),
+        "tip_error_frac": float(err.mean() / true.mean()) if true.mean() > 0 else math.nan,
+        "bend_at_rest_mm": float(rest.mean()),
+        "bend_at_rest_max_mm": float(rest.max()),
+    }
+
+
+@dataclass(frozen=True)
 class EvaluationResult:
     """What :func:`evaluate` returns; :meth:`to_json_dict` gives the issue's JSON layout."""
 
@@ -197,6 +235,18 @@ class EvaluationResult:
     seconds: float
     """Total wall time."""
     config: EvaluateConfig
+    deflections: tuple[TipDeflection, ...] = ()
+    """Tip deflection of each BC of the split: the model's against the FEM's, and the model's bend at zero load."""
+    notes: tuple[str, ...] = ()
+    """Problems of the model itself (degenerate force normalisation or contact-feature statistics)."""
+
+    def deflection_summary(self) -> dict[str, Any]:
+        """``{"overall": {...}, "per_object": {name: {...}}}`` of :func:`summarise_deflections`."""
+        per: dict[str, list[TipDeflection]] = {}
+        for d in self.deflections:
+            per.setdefault(d.object, []).append(d)
+        return {"overall": summarise_deflections(self.deflections),
+                "per_object": {k: summarise_deflections(v) for k, v in per.items()}}
 
     @property
     def n_no_surface(self) -> int:
@@ -219,6 +269,8 @@ class EvaluationResult:
             },
             "seconds": round(self.seconds, 3),
             "config": _config_dict(self.config),
+            "deflection": self.deflection_summary(),
+            "model_notes": list(self.notes),
         }
 
     def table(self) -> str:
@@ -236,6 +288,15 @@ class EvaluationResult:
             row = f"{name:<16}" + "".join(_fmt(d[c], 1e3, 14) for c in cols)
             row += _fmt(d.get("correspondence_err_m"), 1e3, 10)
             lines.append(row)
+        summ = self.deflection_summary()
+        if summ["overall"]:
+            lines.append(f"{'tip deflection':<16}{'error mm':>10}{'true mm':>10}{'error %':>10}{'rest mm':>10}"
+                         f"{'rest max':>10}")
+            for name, d in (("all", summ["overall"]), *sorted(summ["per_object"].items())):
+                lines.append(f"{name:<16}{d['tip_error_mm']:>10.3f}{d['tip_true_mm']:>10.3f}"
+                             f"{100 * d['tip_error_frac']:>10.1f}{d['bend_at_rest_mm']:>10.3f}"
+                             f"{d['bend_at_rest_max_mm']:>10.3f}")
+        lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
 
@@ -338,20 +399,22 @@ def _deform_params(
     where: str,
     *,
     z: torch.Tensor | None = None,
-) -> tuple[HypoParams, torch.Tensor]:
-    """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m))."""
+    u: torch.Tensor | None = None,
+) -> tuple[HypoParams, torch.Tensor, torch.Tensor]:
+    """θ_d of a BC from its contact set and reaction force (or from a given force code z (1, m) and force u
+    (1, 3) N); also returns z and u."""
     import torch
 
     with torch.no_grad():
-        if z is None:
+        if z is None or u is None:
             Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
             if len(Q) == 0:
                 raise DatasetError(f"{where}: contact_points is empty")
-            u = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
+            u_np = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(3)
             Qt = torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32)).unsqueeze(0)
-            ut = torch.from_numpy(u.astype(np.float32)).unsqueeze(0)
-            z = model.force_code(model.contact_feature(Qt, None), ut)
-        return model.deform_params(z, torch.tensor([idx])), z
+            u = torch.from_numpy(u_np.astype(np.float32)).unsqueeze(0)
+            z = model.force_code(model.contact_feature(Qt, None), u)
+        return model.deform_params(z, torch.tensor([idx]), u), z, u
 
 
 def _sdf_at(fn: Callable[[torch.Tensor], torch.Tensor], pts: np.ndarray, chunk: int) -> np.ndarray:
@@ -432,6 +495,8 @@ def evaluate(
     """
     import torch
 
+    from virdo_est.model.virdo import model_notes
+
     if split not in ("train", "test"):
         raise ConfigError(f"evaluate: split must be 'train' or 'test', got {split!r}")
     cfg = config or EvaluateConfig()
@@ -465,6 +530,7 @@ def evaluate(
     bar = tqdm(total=len(chosen) + len(split_bcs), desc=f"evaluate {split}", unit="shape", disable=not progress)
     per_object: list[ShapeResult] = []
     per_bc: list[ShapeResult] = []
+    deflections: list[TipDeflection] = []
     with torch.no_grad():
         nominal_nodes: dict[str, np.ndarray] = {}
         theta_o_of: dict[str, HypoParams] = {}
@@ -499,7 +565,7 @@ def evaluate(
             idx = indices[obj.name]
             where = f"dataset object {obj.name!r} bc {bc.bc}"
             arrays = bc.arrays()
-            theta_d, _ = _deform_params(model, arrays, idx, where)
+            theta_d, _, _ = _deform_params(model, arrays, idx, where)
             theta_o = theta_o_of[obj.name]
 
             def f_def(p: torch.Tensor, th_o: HypoParams = theta_o, th_d: HypoParams = theta_d) -> torch.Tensor:
@@ -512,6 +578,10 @@ def evaluate(
                     f"{where}: surface_nodes has shape {nodes_def.shape}, the nominal file {nodes_nom.shape} "
                     "(the node correspondence needs the same nodes in the same order)"
                 )
+
+            deflections.append(_tip_deflection(model, idx, arrays, nodes_nom=nodes_nom, nodes_def=nodes_def,
+                                               name=obj.name, bc=int(bc.bc), scale_m=float(obj.scale_m),
+                                               where=where, cfg=cfg))
 
             def corr(
                 th_d: HypoParams = theta_d, nom: np.ndarray = nodes_nom, true: np.ndarray = nodes_def
@@ -549,7 +619,73 @@ def evaluate(
         per_object=tuple(per_object),
         seconds=time.perf_counter() - t_start,
         config=cfg,
+        deflections=tuple(deflections),
+        notes=tuple(model_notes(model)),
     )
+
+
+def _tip_deflection(
+    model: VirdoModel, idx: int, arrays: Mapping[str, np.ndarray], *, nodes_nom: np.ndarray,
+    nodes_def: np.ndarray, name: str, bc: int, scale_m: float, where: str, cfg: EvaluateConfig,
+    force_scale: float = 1.0,
+) -> TipDeflection:
+    """The tip (nominal surface node farthest along +x) of one BC: the FEM's deflection (× ``force_scale``),
+    the model's with the BC's contact set and ``force_scale`` × its reaction, and the model's at zero force,
+    metres."""
+    import torch
+
+    Q = _array(arrays, "contact_points", where, ndim=2, shape_tail=(3,))
+    if len(Q) == 0:
+        raise DatasetError(f"{where}: contact_points is empty")
+    u = _array(arrays, "reaction_N", where, shape_tail=(3,)).reshape(1, 3) * force_scale
+    tip = int(np.argmax(nodes_nom[:, 0]))
+    tip_t = torch.from_numpy(np.ascontiguousarray(nodes_nom[tip : tip + 1], dtype=np.float32))[None]
+    moved = []
+    with torch.no_grad():
+        c = model.contact_feature(torch.from_numpy(np.ascontiguousarray(Q, dtype=np.float32))[None], None)
+        for force in (u, np.zeros((1, 3))):
+            theta = model.deform_params_from_contact(c, torch.from_numpy(force.astype(np.float32)), [idx])
+            x, _ = model.deformed_positions(tip_t, theta, tol=cfg.correspondence_tol,
+                                            max_iter=cfg.correspondence_max_iter)
+            moved.append((x[0, 0] - tip_t[0, 0]).double().numpy() * scale_m)
+    return TipDeflection(
+        object=name, bc=bc, true_m=(nodes_def[tip] - nodes_nom[tip]).astype(np.float64) * scale_m * force_scale,
+        model_m=moved[0], rest_m=moved[1],
+    )
+
+
+def tip_deflections(
+    model: VirdoModel | str | os.PathLike[str],
+    dataset: DatasetLike | str | os.PathLike[str],
+    split: Split = "test",
+    *,
+    force_scale: float = 1.0,
+    config: EvaluateConfig | None = None,
+) -> list[TipDeflection]:
+    """The tip deflections of every BC of ``split`` without the SDF reconstructions of :func:`evaluate`
+    (seconds, not minutes). ``force_scale``: the model is given that multiple of each BC's reaction and the
+    truth is scaled by the same factor — exact for the linear-elastic FEM datasets (``nonlinear = "linear"``),
+    so a factor above the largest trained load tests extrapolation against the FEM."""
+    cfg = config or EvaluateConfig()
+    model, ds = _load_inputs(model, dataset)
+    model.eval()
+    out = []
+    nominal: dict[str, np.ndarray] = {}
+    for bc in ds.bcs:
+        if bc.split != split:
+            continue
+        obj = next(o for o in ds.objects if o.name == bc.object)
+        idx = _model_index(model, obj.name)
+        if obj.name not in nominal:
+            nominal[obj.name] = _array(obj.nominal(), "surface_nodes", f"dataset object {obj.name!r} nominal.npz",
+                                       ndim=2, shape_tail=(3,))
+        where = f"dataset object {obj.name!r} bc {bc.bc}"
+        arrays = bc.arrays()
+        nodes_def = _array(arrays, "surface_nodes", where, ndim=2, shape_tail=(3,))
+        out.append(_tip_deflection(model, idx, arrays, nodes_nom=nominal[obj.name], nodes_def=nodes_def,
+                                   name=obj.name, bc=int(bc.bc), scale_m=float(obj.scale_m), where=where, cfg=cfg,
+                                   force_scale=force_scale))
+    return out
 
 
 def write_json(path: str | os.PathLike[str], data: Any) -> Path:
@@ -671,13 +807,14 @@ def interpolate(
     nodes_t = torch.from_numpy(np.ascontiguousarray(nodes, dtype=np.float32)).unsqueeze(0)
     with torch.no_grad():
         theta_o = model.object_params(torch.tensor([idx]))
-        _, z_a = _deform_params(model, bc_a.arrays(), idx, f"dataset object {obj.name!r} bc {bc_a.bc}")
-        _, z_b = _deform_params(model, bc_b.arrays(), idx, f"dataset object {obj.name!r} bc {bc_b.bc}")
+        _, z_a, u_a = _deform_params(model, bc_a.arrays(), idx, f"dataset object {obj.name!r} bc {bc_a.bc}")
+        _, z_b, u_b = _deform_params(model, bc_b.arrays(), idx, f"dataset object {obj.name!r} bc {bc_b.bc}")
         results: list[InterpolationStep] = []
         meshes_m: list[SurfaceMesh] = []
         for i, t in enumerate(np.linspace(lo, hi, steps)):
             z = (1.0 - float(t)) * z_a + float(t) * z_b
-            theta_d, _ = _deform_params(model, {}, idx, "", z=z)
+            u_t = (1.0 - float(t)) * u_a + float(t) * u_b
+            theta_d, _, _ = _deform_params(model, {}, idx, "", z=z, u=u_t)
 
             def f(p: torch.Tensor, th_d: HypoParams = theta_d) -> torch.Tensor:
                 return model.sdf_deformed(p.unsqueeze(0), theta_o, th_d)[0]
