@@ -553,10 +553,10 @@ def _distances_to_mesh(V: F64, F: NDArray[np.int64], *points: F64) -> list[F64]:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(F, np.uint32)))
-    return [scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(p, np.float32))).numpy().astype(np.float64)
-            for p in points]
+    scene.add_triangles(o3d.core.Tensor.from_numpy(np.ascontiguousarray(V, np.float32)),
+                        o3d.core.Tensor.from_numpy(np.ascontiguousarray(F, np.uint32)))
+    return [scene.compute_distance(o3d.core.Tensor.from_numpy(np.ascontiguousarray(p, np.float32))).numpy()
+            .astype(np.float64) for p in points]
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -147,6 +147,9 @@ class AnalyticModel:
     def deform_params(self, z: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
         return z  # the translation T, (1, 3)
 
+    def deform_params_from_contact(self, c: torch.Tensor, u: torch.Tensor, idx: object) -> torch.Tensor:
+        return self.deform_params(self.force_code(c, u), torch.as_tensor(idx), u)
+
     def sdf_deformed(self, x: torch.Tensor, radius: float, T: torch.Tensor) -> torch.Tensor:
         return self.sdf_nominal(x - T[:, None, :], radius)  # s(x) = O(x + D(x)), D(x) = −T
 
