@@ -188,8 +188,18 @@ def test_evaluate_bad_inputs_are_one_line_errors(tiny_dataset, tiny_model_file, 
 
 def test_narrow_band_is_exact_on_the_spatula_geometry(tiny_dataset):
     """The true signed distance of the FEM spatula (2 mm blade, thinner than a coarse cell): the narrow band
-    gives the very mesh of the full grid with a fraction of the evaluations."""
+    gives the mesh of the full grid, near the surface, with a fraction of the evaluations.
+
+    Compared as geometry, not as arrays: Open3D's sign comes from one parity ray per point, and a ray that
+    grazes an edge of the thin blade is counted differently by Embree's SIMD paths on different CPUs. Far from
+    the surface such a wrong sign is an isolated grid point that the full grid meshes into a tiny closed blob
+    (8 triangles; seen on an AMD EPYC: 17756 faces against the band's 17748) and the narrow band, which does
+    not evaluate there, does not. So: every vertex of the band's mesh lies on the spatula (within a cell
+    diagonal, by the closest-point distance, which uses no ray); the full mesh's vertices there are the band's
+    (1e-6: float32 rounding of coordinates ≤ 1); the blobs elsewhere are a small share of the full mesh.
+    """
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     from virdo_est import meshing
     from virdo_est.dataset import load_dataset
@@ -205,10 +215,25 @@ def test_narrow_band_is_exact_on_the_spatula_geometry(tiny_dataset):
     def sdf(p: np.ndarray) -> np.ndarray:
         return scene.compute_signed_distance(o3d.core.Tensor.from_numpy(np.ascontiguousarray(p))).numpy()
 
+    def on_spatula(v: np.ndarray, tol: float) -> np.ndarray:
+        return scene.compute_distance(o3d.core.Tensor.from_numpy(np.ascontiguousarray(v))).numpy() <= tol
+
     band = meshing.evaluate_sdf_grid(sdf, resolution=160)
     full = meshing.evaluate_sdf_grid(sdf, resolution=160, narrow_band=False)
     assert band.n_evaluated < 0.1 * full.n_evaluated
     a, b = meshing.marching_cubes(band), meshing.marching_cubes(full)
     assert len(a.faces) > 1000
-    np.testing.assert_array_equal(a.faces, b.faces)
-    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
+    cell = float(np.sqrt(3.0) * band.spacing)
+    assert on_spatula(a.vertices, cell).all()
+    near = on_spatula(b.vertices, cell)
+    assert (~near).mean() < 0.01  # sign-noise blobs only
+    va, vb = a.vertices.astype(np.float64), b.vertices[near].astype(np.float64)
+    assert len(va) == len(vb)
+    assert cKDTree(vb).query(va)[0].max() < 1e-6
+    assert cKDTree(va).query(vb)[0].max() < 1e-6
+    # the same triangles near the surface: equal areas there (float64 sums of the same float32 triangles)
+    kept = near[b.faces].all(axis=1)
+    assert kept.sum() == len(a.faces)
+    assert meshing.SurfaceMesh(b.vertices, b.faces[kept]).triangle_areas().sum() == pytest.approx(
+        a.triangle_areas().sum(), rel=1e-6
+    )
