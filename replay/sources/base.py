@@ -1,4 +1,17 @@
-"""The one reader interface every log family implements (:class:`LogSource`)."""
+"""The one reader interface every log family implements (:class:`LogSource`), and the guard around the libraries.
+
+Where the guard against corrupt logs sits: at the boundary, around every call into a reading library
+(:func:`wrap_errors` for opening and indexing, :func:`guarded` for iteration, a ``try`` per decode), not in
+re-validating the libraries' length fields before they read them. The libraries open the files themselves (no
+bounded file object can be slipped under them) and read lengths in many places (records, chunk indexes,
+compressed and uncompressed sizes, CDR sequences); checking all of them first would re-implement both parsers.
+A length beyond the bytes left in the file makes a library ask for one buffer of that size, and that has one
+of two ends: the allocation fails at once (``MemoryError``: nothing was allocated, so it is safe to catch), or
+it is granted lazily and the read returns the bytes that exist, which the library reports as a short read. The
+guard turns both, and every other foreign exception, into one :class:`LogReadError` line naming the file.
+``benchmarks/fuzz_logs.py`` (and its slice in ``tests/replay/test_fuzz.py``) checks that no other exception
+escapes.
+"""
 
 from __future__ import annotations
 
@@ -24,9 +37,13 @@ class TopicInfo:
     count: int
 
 
+CORRUPT_LENGTH = "a length field asks for more memory than there is (a corrupt file?)"
+"""What a ``MemoryError`` inside a reading library means: it trusted a garbage length (see the module docstring)."""
+
+
 def one_line(exc: BaseException) -> str:
-    """An exception as one line: ``Type: message`` with newlines folded."""
-    text = " ".join(str(exc).split())
+    """An exception as one line: ``Type: message`` with newlines folded (a ``MemoryError`` says what it means)."""
+    text = CORRUPT_LENGTH if isinstance(exc, MemoryError) else " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
@@ -59,12 +76,8 @@ def wrap_errors(path: Path, what: str) -> Iterator[None]:
         yield
     except ReplayError:
         raise
-    except FileNotFoundError as exc:
-        raise LogReadError(f"{path}: no such file ({exc.filename or exc})") from exc
-    except (KeyboardInterrupt, MemoryError, GeneratorExit):
-        raise
-    except Exception as exc:  # library errors are many and unrelated: report each as one line
-        raise LogReadError(f"{path}: {what}: {one_line(exc)}") from exc
+    except Exception as exc:  # library errors are many and unrelated (MemoryError too): report each as one line
+        raise as_log_error(path, what, exc) from exc
 
 
 class LogSource(ABC):

@@ -33,7 +33,8 @@ class McapSource(LogSource):
     def __init__(self, path: Path) -> None:
         self.path = path
         self.note = ""
-        self._file: IO[bytes] = path.open("rb")
+        with wrap_errors(path, "cannot open MCAP"):
+            self._file: IO[bytes] = path.open("rb")
         self._closed = False
         try:
             with wrap_errors(path, "cannot open MCAP"):
