@@ -3,8 +3,9 @@
 Discovery rules (each choice comes with a one-line reason that ``inspect`` prints):
 
 - depth: the ``sensor_msgs/Image`` topic, or an image_transport ``…/compressedDepth`` topic
-  (``sensor_msgs/CompressedImage``) when its raw image was not recorded beside it; among several, the only one
-  whose name contains ``depth``.
+  (``sensor_msgs/CompressedImage``) when its raw image was not recorded beside it, or a ``…/compressed`` one
+  whose name contains ``depth`` (a driver's 16-bit PNG depth; colour ``…/compressed`` topics are not depth) when
+  its raw image was not recorded beside it; among several, the only one whose name contains ``depth``.
 - camera_info: the ``sensor_msgs/CameraInfo`` topic; among several, the one in the depth image's namespace
   (``/camera/depth`` for ``/camera/depth/image_rect_raw`` and ``/camera/depth/image_rect_raw/compressedDepth``).
 - wrench: the ``geometry_msgs/WrenchStamped`` topic (else a header-less ``geometry_msgs/Wrench`` one).
@@ -39,12 +40,18 @@ from replay.sources.decode import CAMERA_INFO_TYPES, DEPTH_TYPES, IMAGE, TF_TYPE
 ROLES = ("depth", "camera_info", "wrench", "tf")
 ESTIMATE_PREFIX = "/virdo_est/"
 _COMPRESSED_DEPTH = "/compressedDepth"
+_COMPRESSED = "/compressed"
 
 
 def _image_base(topic: str) -> str:
-    """The raw image topic of an image_transport sub-topic (``…/image_rect_raw/compressedDepth`` ->
-    ``…/image_rect_raw``); any other topic as it is."""
-    return topic.removesuffix(_COMPRESSED_DEPTH)
+    """The raw image topic of an image_transport sub-topic (``…/image_rect_raw/compressedDepth`` or
+    ``…/image_rect_raw/compressed`` -> ``…/image_rect_raw``); any other topic as it is."""
+    return topic.removesuffix(_COMPRESSED_DEPTH).removesuffix(_COMPRESSED)
+
+
+def _compressed_depth_candidate(topic: str) -> bool:
+    """An image_transport topic that can hold depth: ``…/compressedDepth``, or ``…/compressed`` named *depth*."""
+    return topic.endswith(_COMPRESSED_DEPTH) or (topic.endswith(_COMPRESSED) and "depth" in topic.lower())
 
 
 _ROLE_TYPES: dict[str, tuple[str, ...]] = {
@@ -190,9 +197,13 @@ def discover(
         if role != "depth":
             return found
         raw = {t.name for t in found if t.type == IMAGE}
-        # compressed images: only image_transport's compressedDepth ones, and not beside their raw image
-        return [t for t in found if t.type == IMAGE
-                or (t.name.endswith(_COMPRESSED_DEPTH) and _image_base(t.name) not in raw)]
+        # compressed images: image_transport's compressedDepth ones and depth-named compressed ones, not beside
+        # their raw image (nor a compressed one beside a compressedDepth one of the same image)
+        comp = [t for t in found if t.type != IMAGE and _compressed_depth_candidate(t.name)
+                and _image_base(t.name) not in raw]
+        cd_bases = {_image_base(t.name) for t in comp if t.name.endswith(_COMPRESSED_DEPTH)}
+        comp = [t for t in comp if t.name.endswith(_COMPRESSED_DEPTH) or _image_base(t.name) not in cd_bases]
+        return [t for t in found if t.type == IMAGE] + comp
 
     # depth
     if ov.depth is not None:
@@ -202,11 +213,12 @@ def discover(
         cands = of("depth")
         if not cands:
             raise TopicError(
-                f"{where}: no depth topic (no sensor_msgs/Image or …/compressedDepth topic; the log has "
-                f"{len(topics)} topics)"
+                f"{where}: no depth topic (no sensor_msgs/Image, …/compressedDepth or depth …/compressed topic; "
+                f"the log has {len(topics)} topics)"
             )
         if len(cands) == 1:
-            kind = "sensor_msgs/Image" if cands[0].type == IMAGE else "compressedDepth image"
+            kind = ("sensor_msgs/Image" if cands[0].type == IMAGE else "compressedDepth image"
+                    if cands[0].name.endswith(_COMPRESSED_DEPTH) else "compressed (PNG) depth image")
             depth, reasons["depth"] = cands[0].name, f"the only {kind} topic"
         else:
             named = [t for t in cands if "depth" in t.name.lower()]

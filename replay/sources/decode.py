@@ -99,22 +99,29 @@ _COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")  # compressed_depth_image_trans
 
 
 def decode_compressed_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
-    """A ``sensor_msgs/CompressedImage`` from ``compressed_depth_image_transport`` (the ``…/compressedDepth``
-    topics; format ``"16UC1; compressedDepth png"``, ``"32FC1; compressedDepth png"`` or, from older versions,
-    ``"16UC1; compressedDepth"``) -> :class:`DepthImage`, lossless for 16UC1.
+    """A depth ``sensor_msgs/CompressedImage`` -> :class:`DepthImage`, lossless for 16-bit depth. Two kinds:
 
-    The data is a 12-byte header (format, two float32 quantisation parameters A, B) and a 16-bit PNG: the
-    millimetres themselves for 16UC1; for 32FC1 a quantised inverse depth q, depth = A / (q − B) metres, 0 = no
-    depth (NaN). RVL-coded images and colour ``…/compressed`` images are refused with the reason."""
+    - ``compressed_depth_image_transport`` (the ``…/compressedDepth`` topics; format ``"16UC1; compressedDepth
+      png"``, ``"32FC1; compressedDepth png"`` or, from older versions, ``"16UC1; compressedDepth"``): a 12-byte
+      header (format, two float32 quantisation parameters A, B) and a 16-bit PNG: the millimetres themselves for
+      16UC1 (A and B unused, whatever they hold); for 32FC1 a quantised inverse depth q, depth = A / (q − B)
+      metres, 0 = no depth (NaN);
+    - image_transport's ``compressed`` plugin given a 16-bit image (``…/compressed`` topics; format ``"16UC1; png
+      compressed"``, ``"mono16; png compressed …"``, or plain ``"png"`` from old drivers): a plain 16-bit PNG of
+      the millimetres, no header.
+
+    RVL-coded images, JPEG and 8-bit or colour images are refused with the reason."""
     import cv2
 
     fmt = str(msg.format)
     enc, _, rest = fmt.partition(";")
     enc, rest = enc.strip(), rest.strip()
     if not rest.startswith("compressedDepth"):
+        if (rest.split()[:1] or [enc]) == ["png"]:
+            return _png_depth(msg, fmt, enc, topic=topic, log_time_ns=log_time_ns)
         raise LogReadError(
-            f"topic {topic}: CompressedImage with format {fmt!r} is not a compressedDepth depth image (a colour "
-            "image?); give the depth topic with --depth-topic"
+            f"topic {topic}: CompressedImage with format {fmt!r} is not a compressedDepth or 16-bit PNG depth "
+            "image (JPEG is lossy and for colour images); give the depth topic with --depth-topic"
         )
     method = rest.removeprefix("compressedDepth").strip() or "png"
     if method != "png":
@@ -143,6 +150,22 @@ def decode_compressed_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthI
     else:
         pixels, scale = img, 0.001
     return _depth_record(msg, topic=topic, log_time_ns=log_time_ns, pixels=pixels, encoding=enc, scale=scale)
+
+
+def _png_depth(msg: Any, fmt: str, enc: str, *, topic: str, log_time_ns: int) -> DepthImage:
+    """The plain 16-bit PNG of image_transport's ``compressed`` plugin (no compressedDepth header)."""
+    import cv2
+
+    if enc not in ("16UC1", "mono16", "png"):
+        raise LogReadError(
+            f"topic {topic}: CompressedImage with format {fmt!r} holds a {enc} image, not 16-bit depth (16UC1 or "
+            "mono16)"
+        )
+    img = cv2.imdecode(np.ascontiguousarray(_bytes(msg.data)), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2 or img.dtype != np.uint16:
+        got = "nothing" if img is None else f"a {img.dtype} image of shape {img.shape}"
+        raise LogReadError(f"topic {topic}: the PNG of format {fmt!r} decodes to {got}, not a 16-bit depth image")
+    return _depth_record(msg, topic=topic, log_time_ns=log_time_ns, pixels=img, encoding="16UC1", scale=0.001)
 
 
 def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
