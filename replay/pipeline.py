@@ -414,8 +414,54 @@ def _world_poses(pre: SessionPreprocessor, frame: Frame) -> tuple[F64 | None, F6
 # ---------------------------------------------------------------------------------------------------------
 # accuracy against a ground-truth sidecar
 # ---------------------------------------------------------------------------------------------------------
+def match_truth_frames(
+    results: list[FrameResult], log_times: NDArray[np.int64], stamps: NDArray[np.int64] | None, keep: NDArray[np.bool_]
+) -> dict[int, tuple[int, str]]:
+    """Which truth frame each result is: ``{result index: (truth index, "stamp" | "log_time")}``.
+
+    Frames are identified by their header stamps, as everywhere in ROS (a log re-recorded through another rig keeps
+    them; receive times move by milliseconds): a result is the truth frame whose ``frame_stamp_ns`` is nearest its
+    ``stamp_ns``, within half a frame period (the median spacing of the truth's frames). Stamp-less data (a stamp of
+    0, or a sidecar without ``frame_stamp_ns``) is matched the same way by log time. Truth frames not written to the
+    log (``keep`` False) match nothing; each truth frame matches one result at most (the nearest)."""
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return {}
+    candidates: list[tuple[int, int, int, str]] = []  # (distance, result, truth, by)
+    for by, clock in (("stamp", stamps), ("log_time", log_times)):
+        if clock is None:
+            continue
+        t = clock[idx]
+        order = np.argsort(t, kind="stable")
+        t_sorted, i_sorted = t[order], idx[order]
+        gaps = np.diff(t_sorted)
+        gaps = gaps[gaps > 0]
+        half = int(np.median(gaps)) // 2 if gaps.size else np.iinfo(np.int64).max
+        for k, r in enumerate(results):
+            own = int(r.stamp_ns) if by == "stamp" else int(r.log_time_ns)
+            if by == "stamp" and own == 0:
+                continue
+            if by == "log_time" and stamps is not None and int(r.stamp_ns) != 0:
+                continue  # stamped: matched by stamp or not at all
+            j = int(np.searchsorted(t_sorted, own))
+            near = [c for c in (j - 1, j) if 0 <= c < len(t_sorted)]
+            c = min(near, key=lambda c: abs(int(t_sorted[c]) - own))
+            dist = abs(int(t_sorted[c]) - own)
+            if dist <= half:
+                candidates.append((dist, k, int(i_sorted[c]), by))
+    out: dict[int, tuple[int, str]] = {}
+    taken: set[int] = set()
+    for _dist, k, i, by in sorted(candidates):
+        if k not in out and i not in taken:
+            out[k] = (i, by)
+            taken.add(i)
+    return out
+
+
 def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scale_m: float) -> dict[str, float]:
-    """Accuracy of the estimates against the simulator's sidecar (matched by the frames' log times).
+    """Accuracy of the estimates against the simulator's sidecar, frames matched as :func:`match_truth_frames`
+    says (by header stamp, log time for stamp-less frames; ``frames_matched_by_stamp`` and
+    ``frames_matched_by_log_time`` count which was used).
 
     ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between area-uniform
     samples of the estimated deformed mesh and the true deformed surface (the sidecar's dense
@@ -438,22 +484,24 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         if missing:
             raise ReplayError(f"{truth_path}: not a session truth file (missing {', '.join(missing)})")
         log_times = np.asarray(z["frame_log_time_ns"], dtype=np.int64)
+        stamps = np.asarray(z["frame_stamp_ns"], dtype=np.int64) if "frame_stamp_ns" in z.files else None
         written = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
         # dense, area-uniform samples of the true surface when the sidecar has them (no mesh-resolution floor)
         true_v = z["surface_points_m"] if "surface_points_m" in z.files else z["vertices_m"]
         true_d = z["deflection_m"]
         nominal = np.asarray(z["nominal_vertices_m"], dtype=np.float64)
         tip = int(z["tip_vertex"])
-    by_time = {int(t): i for i, t in enumerate(log_times) if written is None or written[i]}
+    keep = np.ones(len(log_times), dtype=bool) if written is None else written
+    matches = match_truth_frames(results, log_times, stamps, keep)
     cds: list[float] = []
     derr: list[float] = []
     terr: list[float] = []
     tip_true: list[float] = []
     nn: NDArray[np.int64] | None = None
     n_flagged = 0
-    for r in results:
+    for k, r in enumerate(results):
         est = r.estimate
-        i = by_time.get(int(r.log_time_ns))
+        i = matches.get(k, (None, ""))[0]
         if i is None or est is None:
             continue
         n_flagged += int(bool(getattr(est, "flagged", False)))
@@ -475,9 +523,15 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         terr.append(float(np.linalg.norm(ed[tip] - td[tip])))
         tip_true.append(float(np.linalg.norm(td[tip])))
     if not cds:
-        raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
+        raise ReplayError(
+            f"{truth_path}: no estimated frame matches a frame of the truth file (by header stamp, or log time for "
+            "stamp-less frames, within half a frame period)"
+        )
+    by = [matches[k][1] for k, r in enumerate(results) if k in matches and r.estimate is not None]
     return {
         "frames_compared": float(len(cds)),
+        "frames_matched_by_stamp": float(by.count("stamp")),
+        "frames_matched_by_log_time": float(by.count("log_time")),
         "frames_compared_flagged": float(n_flagged),
         "cd_mean": float(np.mean(cds)),
         "cd_median": float(np.median(cds)),
