@@ -8,9 +8,18 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from replay.errors import TopicError
+import numpy as np
+
+from replay.errors import ReplayError, TopicError
 from replay.sources import SUPPORTED_TYPES, open_log
+from replay.sources.base import one_line
 from replay.topics import TopicOverrideError, TopicOverrides, select_topics
+
+SCENE_UPDATE = "foxglove_msgs/msg/SceneUpdate"
+LATENT_STATE = "virdo_est_msgs/msg/LatentState"
+ESTIMATE_TYPES = frozenset((SCENE_UPDATE, LATENT_STATE))
+"""The toolkit's own output types (an annotated log's ``/virdo_est/mesh`` and ``/virdo_est/state``), which
+``inspect`` decodes and summarises (replay does not read them)."""
 
 
 @dataclass(frozen=True)
@@ -25,6 +34,8 @@ class TopicSummary:
     rate_hz: float | None
     decodable: bool
     role: str | None
+    summary: str = ""
+    """What the messages hold, for the toolkit's own estimate topics (see :data:`ESTIMATE_TYPES`)."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +87,7 @@ class LogInspection:
         widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
         for r in rows:
             lines.append("  " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip())
+        lines.extend(f"  {t.name}: {t.summary}" for t in self.topics if t.summary)
         lines.append("replay would use:")
         if self.error:
             lines.append(f"  nothing: {self.error}")
@@ -106,12 +118,15 @@ def inspect_log(path: str | os.PathLike[str], overrides: TopicOverrides | None =
         firsts: dict[str, int] = {}
         lasts: dict[str, int] = {}
         counts: dict[str, int] = {}
+        own = {t.name: _EstimateSummary(t.type) for t in log.topics if t.type in ESTIMATE_TYPES}
         for raw in log.raw_messages():
             t = raw.log_time_ns
             if raw.topic not in firsts:
                 firsts[raw.topic] = t
             lasts[raw.topic] = max(t, lasts.get(raw.topic, t))
             counts[raw.topic] = counts.get(raw.topic, 0) + 1
+            if raw.topic in own:
+                own[raw.topic].add(log, raw)
         error = None
         selected: dict[str, Any] = {"depth": None, "camera_info": None, "wrench": None, "tf": []}
         reasons: dict[str, str] = {}
@@ -145,8 +160,9 @@ def inspect_log(path: str | os.PathLike[str], overrides: TopicOverrides | None =
                     start_ns=t0,
                     end_ns=t1,
                     rate_hz=rate,
-                    decodable=info.type in SUPPORTED_TYPES,
+                    decodable=info.type in SUPPORTED_TYPES or (info.name in own and own[info.name].error is None),
                     role=roles.get(info.name),
+                    summary=own[info.name].text() if info.name in own else "",
                 )
             )
             if n != info.count:
@@ -166,3 +182,57 @@ def inspect_log(path: str | os.PathLike[str], overrides: TopicOverrides | None =
             error=error,
             note=log.note,
         )
+
+
+class _EstimateSummary:
+    """Decodes one estimate topic's messages as they pass and sums them up in a line."""
+
+    def __init__(self, msgtype: str) -> None:
+        self.msgtype = msgtype
+        self.n = 0
+        self.flagged = 0
+        self.dims: set[int] = set()
+        self.statuses: dict[str, int] = {}
+        self.tip_max_m = 0.0
+        self.vertices = self.triangles = 0
+        self.entities: set[str] = set()
+        self.error: str | None = None
+
+    def add(self, log: Any, raw: Any) -> None:
+        if self.error is not None:
+            return
+        try:
+            msg = log.decode(raw)
+            if self.msgtype == LATENT_STATE:
+                self.flagged += int(bool(msg.flagged))
+                self.dims.add(int(msg.dim))
+                self.statuses[str(msg.status)] = self.statuses.get(str(msg.status), 0) + 1
+                tip = msg.tip_deflection
+                self.tip_max_m = max(self.tip_max_m, float(np.sqrt(tip.x**2 + tip.y**2 + tip.z**2)))
+            else:
+                self.vertices = self.triangles = 0  # the last update's mesh
+                for ent in msg.entities:
+                    self.entities.add(str(ent.id))
+                    for tri in ent.triangles:
+                        n_idx = len(tri.indices)
+                        self.vertices += len(tri.points)
+                        self.triangles += n_idx // 3 if n_idx else len(tri.points) // 3
+        except ReplayError as exc:
+            self.error = str(exc).rsplit(": ", 1)[-1]
+            return
+        except Exception as exc:  # the decoded message lacks the fields of our definition: not ours
+            self.error = one_line(exc)
+            return
+        self.n += 1
+
+    def text(self) -> str:
+        if self.error is not None:
+            return f"cannot decode after {self.n} messages: {self.error}"
+        if self.msgtype == LATENT_STATE:
+            status = ", ".join(f"{k} {v}" for k, v in sorted(self.statuses.items()))
+            dims = "/".join(str(d) for d in sorted(self.dims)) or "-"
+            return (f"{self.n} estimates ({self.flagged} flagged), latent dim {dims}, largest tip deflection "
+                    f"{self.tip_max_m * 1e3:.2f} mm; {status}")
+        ids = ", ".join(sorted(self.entities)) or "none"
+        return (f"{self.n} scene updates (entities: {ids}); last mesh {self.vertices} vertices, "
+                f"{self.triangles} triangles")
