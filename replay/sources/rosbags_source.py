@@ -57,20 +57,35 @@ class RosbagsSource(LogSource):
         self.storage = storage
         self.note = ""
         self._reader = self._open(path)
-        if path.is_dir() and _qos_mismatch(self._reader):
-            files = _storage_files(path)
-            self._reader.close()
-            if len(files) != 1:
-                raise LogReadError(
-                    f"{path}: metadata.yaml's topic QoS disagrees with the storage files and the bag is "
-                    f"split over {len(files)} files: open one storage file at a time"
-                )
-            self.note = f"metadata.yaml QoS disagrees with {files[0].name}; read the storage file directly"
-            self._reader = self._open(files[0])
-        self._conns: dict[str, list[Any]] = {c.topic: [] for c in self._reader.connections}
-        for c in self._reader.connections:
-            self._conns[c.topic].append(c)
         self._closed = False
+        try:
+            with wrap_errors(path, f"cannot read the {fmt} log's connections"):
+                mismatch = path.is_dir() and _qos_mismatch(self._reader)
+            if mismatch:
+                files = _storage_files(path)
+                if len(files) != 1:
+                    raise LogReadError(
+                        f"{path}: metadata.yaml's topic QoS disagrees with the storage files and the bag is "
+                        f"split over {len(files)} files: open one storage file at a time"
+                    )
+                self._reader.close()
+                self.note = f"metadata.yaml QoS disagrees with {files[0].name}; read the storage file directly"
+                self._closed = True
+                self._reader = self._open(files[0])
+                self._closed = False
+            # the topic list and time range once, under the guard: rosbags computes them lazily from index data
+            # (a corrupt storage file breaks them with a TypeError or the like)
+            with wrap_errors(path, f"cannot read the {self.format} log's topic index"):
+                self._conns: dict[str, list[Any]] = {}
+                for c in self._reader.connections:
+                    self._conns.setdefault(str(c.topic), []).append(c)
+                self._topics = self._read_topics()
+                count = int(self._reader.message_count)
+                self._start = int(self._reader.start_time) if count > 0 else None
+                self._end = int(self._reader.end_time) - 1 if count > 0 else None
+        except BaseException:
+            self.close()
+            raise
 
     def _open(self, path: Path) -> AnyReader:
         with wrap_errors(self.path, f"cannot open {self.format} log"), warnings.catch_warnings():
@@ -97,21 +112,24 @@ class RosbagsSource(LogSource):
             self._closed = True
             self._reader.close()
 
-    @property
-    def topics(self) -> list[TopicInfo]:
+    def _read_topics(self) -> list[TopicInfo]:
         out = []
         for name, info in sorted(self._reader.topics.items()):
             msgtype = info.msgtype or info.connections[0].msgtype
-            out.append(TopicInfo(name=name, type=normalize_type(msgtype), count=int(info.msgcount)))
+            out.append(TopicInfo(name=str(name), type=normalize_type(str(msgtype)), count=int(info.msgcount)))
         return out
 
     @property
+    def topics(self) -> list[TopicInfo]:
+        return list(self._topics)
+
+    @property
     def start_ns(self) -> int | None:
-        return int(self._reader.start_time) if self._reader.message_count > 0 else None
+        return self._start
 
     @property
     def end_ns(self) -> int | None:
-        return int(self._reader.end_time) - 1 if self._reader.message_count > 0 else None
+        return self._end
 
     def raw_messages(
         self, topics: Iterable[str] | None = None, *, start_ns: int | None = None, stop_ns: int | None = None

@@ -79,3 +79,22 @@ def test_a_garbage_record_length_is_a_one_line_error(sources, tmp_path: Path) ->
     assert CORRUPT_LENGTH in text or "cannot read MCAP" in text
     with pytest.raises(LogReadError, match="length field asks for more memory"):
         RosbagsSource(bad, fmt="mcap", storage="mcap")
+
+
+def test_a_corrupt_topic_row_in_rosbag2_storage_is_a_one_line_error(sources, tmp_path: Path) -> None:
+    """The case the 10 000-case run found: a zeroed stretch of a rosbag2 sqlite3 file left a topic row without
+    its name, and rosbags' lazily computed topic list raised a TypeError (sorting None with str). Here a name of
+    the wrong type (a blob, which sqlite keeps as it is in a text column) does the same."""
+    import shutil
+    import sqlite3
+
+    bag = tmp_path / "bag"
+    shutil.copytree(sources["rosbag2_sqlite3"], bag)
+    db = next(bag.glob("*.db3"))
+    with sqlite3.connect(db) as con:
+        con.execute("UPDATE topics SET name = X'2f74' WHERE id = 1")
+    with pytest.raises(LogReadError) as err:
+        open_log(bag)
+    text = str(err.value)
+    assert text.startswith(f"{bag}: cannot read the ros2 log's topic index: TypeError")
+    assert "\n" not in text
