@@ -23,7 +23,8 @@ line, naming the file), ``bad_error`` (a ReplayError of several lines or not nam
 (any other exception: a bug), ``hang`` (past the bound), ``crash`` (the worker died), ``modified`` (the input's
 hash changed). Prints a table by format and by kind, and the machine. Usage::
 
-    PYTHONPATH=. .venv/bin/python benchmarks/fuzz_logs.py [--cases 10000] [--seed 0] [--timeout 20] [--json F]
+    PYTHONPATH=. .venv/bin/python benchmarks/fuzz_logs.py [--cases 10000] [--seed 0] [--timeout 20] [--json F] \
+        [--formats rosbag2_sqlite3,...]
 
 The test ``tests/replay/test_fuzz.py`` runs a seeded slice of the same campaign.
 """
@@ -580,6 +581,8 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=20.0, help="seconds per case before it counts as a hang")
     ap.add_argument("--mem-limit-gb", type=float, default=3.0, help="worker address-space limit, GiB (0: none)")
     ap.add_argument("--json", type=Path, help="also write the results (counts and non-good cases) here")
+    ap.add_argument("--formats", help="run only these formats' cases (comma-separated), the same cases as in the "
+                                      "full run of --cases and --seed")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _machine import cpu_model
@@ -589,6 +592,12 @@ def main() -> None:
         t0 = time.perf_counter()
         sources = {fmt: write_source(fmt, root / "src") for fmt in FORMATS}
         cases = make_cases(sources, args.cases, args.seed)
+        if args.formats:
+            only = set(args.formats.split(","))
+            unknown = only - set(FORMATS)
+            if unknown:
+                sys.exit(f"unknown format(s) {', '.join(sorted(unknown))} (expected {', '.join(FORMATS)})")
+            cases = [c for c in cases if c.fmt in only]
         print(f"{len(cases)} cases over {len(sources)} sources "
               f"({', '.join(f'{f} {storage_file(p).stat().st_size // 1024} kB' for f, p in sources.items())})")
         results = run_campaign(sources, cases, work=root / "work", timeout_s=args.timeout,
