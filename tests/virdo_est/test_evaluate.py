@@ -294,12 +294,19 @@ def test_json_layout_with_a_real_tiny_model(dataset, tiny_model, tmp_path):
 
 
 def test_narrow_band_matches_the_full_grid_on_a_real_model(dataset, tiny_model):
+    """Every marching-cubes vertex is used (no random subset, which one vertex more or less would reshuffle), and
+    the CDs agree to 1e-3: torch's CPU matmul rounds differently for different batch sizes (1.5e-8 between batches
+    of 7 and 16384 points, measured on an AMD EPYC; which sizes differ depends on the CPU's kernels), and the narrow
+    band evaluates the same points in other batches than the full grid, so a vertex can move by such bits or, at a
+    value within them of zero, appear; a feature the band lost would change the CD by far more."""
     model = tiny_model
-    full_cfg = ev.EvaluateConfig(grid=GridConfig(narrow_band=False))
-    a = ev.evaluate(model, dataset, "test", 97, config=ev.EvaluateConfig(grid=GridConfig(coarse_cells=16)))
+    every_vertex = 10**7
+    full_cfg = ev.EvaluateConfig(grid=GridConfig(narrow_band=False), n_recon_points=every_vertex)
+    band_cfg = ev.EvaluateConfig(grid=GridConfig(coarse_cells=16), n_recon_points=every_vertex)
+    a = ev.evaluate(model, dataset, "test", 97, config=band_cfg)
     b = ev.evaluate(model, dataset, "test", 97, config=full_cfg)
-    assert a.nominal.cd == pytest.approx(b.nominal.cd, rel=1e-6)
-    assert a.deformed.cd == pytest.approx(b.deformed.cd, rel=1e-6)
+    assert a.nominal.cd == pytest.approx(b.nominal.cd, rel=1e-3)
+    assert a.deformed.cd == pytest.approx(b.deformed.cd, rel=1e-3)
     assert sum(r.n_grid_evaluations for r in a.per_bc) < 0.5 * sum(r.n_grid_evaluations for r in b.per_bc)
 
 
