@@ -46,7 +46,8 @@ def truth(tmp_path: Path) -> Path:
 
 
 def result(i: int, *, stamp_ns: int, log_time_ns: int) -> FrameResult:
-    est = SimpleNamespace(vertices_m=NOMINAL + deflection(i), deflection_m=deflection(i), faces=FACES, flagged=False)
+    est = SimpleNamespace(vertices_m=NOMINAL + deflection(i), deflection_m=deflection(i), faces=FACES, flagged=False,
+                          tip_deflection_m=deflection(i)[1])
     return FrameResult(index=i, log_time_ns=log_time_ns, stamp_ns=stamp_ns, cloud_m=np.zeros((0, 3), np.float32),
                        force_N=None, contact_force_sensor_N=None, contact_torque_sensor_Nm=None, estimate=est)
 
