@@ -21,7 +21,9 @@ address-space limit (``RLIMIT_AS``) so that a trusted garbage length fails as an
 swapping the machine. Outcomes: ``read`` (read whole), ``refused`` (a :class:`replay.errors.ReplayError`, one
 line, naming the file), ``bad_error`` (a ReplayError of several lines or not naming the file), ``exception``
 (any other exception: a bug), ``hang`` (past the bound), ``crash`` (the worker died), ``modified`` (the input's
-hash changed). Prints a table by format and by kind, and the machine. Usage::
+hash changed). Prints a table by format and by kind, and the machine. A damaged case that reads whole is damage
+the format cannot see: bag and sqlite3 payloads carry no checksum, and MCAP's data-section, summary and
+attachment CRCs are not checked by either library when it seeks over intact chunks (chunk CRCs are). Usage::
 
     PYTHONPATH=. .venv/bin/python benchmarks/fuzz_logs.py [--cases 10000] [--seed 0] [--timeout 20] [--json F] \
         [--formats rosbag2_sqlite3,...]
