@@ -442,11 +442,12 @@ def model_notes(model: VirdoModel) -> list[str]:
     (legacy per-axis statistics), an object whose contact features carry no information (every unit's std 0
     over its training BCs: dead ReLU units)."""
     notes = []
-    note = model.force_normalisation_note()
+    note = model.force_normalisation_note() if hasattr(model, "force_normalisation_note") else None
     if note:
         notes.append(note)
-    for obj in model.objects:
-        if obj.code_std is not None and float(np.max(obj.code_std)) <= 1e-9:
+    for obj in getattr(model, "objects", ()):
+        std = getattr(obj, "code_std", None)
+        if std is not None and float(np.max(std)) <= 1e-9:
             notes.append(f"object {obj.name!r}: its contact features are constant over its training BCs "
                          f"(code_std = 0, code_mean = {np.array2string(np.asarray(obj.code_mean), precision=3)}): "
                          "the model ignores where the contact is and the estimator's prior on c has zero width; "
