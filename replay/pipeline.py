@@ -11,8 +11,8 @@ beyond the aligner's window).
 Frames (docs/interfaces.md): the object frame is the model's object frame in metres (the built-in tool's
 mesh frame, or the user's mesh frame), named ``object_frame`` in TF; the camera cloud is moved into it with TF
 at each frame's stamp. The F/T reading is compensated (calibration file ``[ft]``, or ``tare="auto"``: the mean
-over the first static stretch) into the contact wrench in the sensor frame, and the model's force input is the
-fixture reaction ``u = -R_object_sensor @ f_contact``.
+over the first rest stretch, :mod:`calibration.rest`) into the contact wrench in the sensor frame, and the model's
+force input is the fixture reaction ``u = -R_object_sensor @ f_contact``.
 """
 
 from __future__ import annotations
@@ -34,10 +34,8 @@ from calibration import (
     CropBox,
     CropSection,
     FTCalibration,
-    StaticSegmentConfig,
-    find_static_segments,
-    tare,
 )
+from calibration.rest import RestConfig, RestStretch, find_rest, tare_at_rest
 from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
 from replay.align import Prefetch, first_frames
 from replay.errors import ReplayError
@@ -67,7 +65,7 @@ class ReplayOptions:
     """TF frame of the model's object coordinates; None: from the calibration file's ``[object]``, else
     ``tool``."""
     tare: TareMode = "auto"
-    """With no ``[ft]`` calibration: ``auto`` subtracts the mean wrench of the first unloaded static stretch;
+    """With no ``[ft]`` calibration: ``auto`` subtracts the mean wrench of the first unloaded rest stretch;
     ``off`` uses the raw reading (only right for a pre-compensated wrench topic)."""
     smooth: SmoothMode = "none"
     """``rts``: an offline Rauch–Tung–Striebel pass over the latent codes, shapes recomputed from them."""
@@ -123,24 +121,36 @@ class StageTimes:
     write: float = 0.0
 
 
-TARE_SEGMENTS = (
-    StaticSegmentConfig(),
-    # short sessions: a 40 ms window still averages 20+ samples of a 500 Hz-1 kHz sensor
-    StaticSegmentConfig(window_ns=40_000_000, min_duration_ns=60_000_000),
+TARE_REST = (
+    RestConfig(),
+    # short sessions: 60 ms still averages 30+ samples of a 500 Hz-1 kHz sensor
+    RestConfig(min_duration_ns=60_000_000, block_ns=20_000_000),
 )
-"""Static-stretch detectors tried in turn by ``--tare auto`` (the default first, then a short-session one)."""
+"""Rest detectors tried in turn by ``--tare auto`` (:mod:`calibration.rest`: no trend and no level change
+against the stream's own noise; the default first, then, for a wrench stream shorter than
+:data:`TARE_SHORT_NS`, a short-session one)."""
+TARE_SHORT_NS = 2_000_000_000
+"""Wrench streams shorter than this may rest for only 60 ms (a test session of 20 frames); longer ones need the
+default 0.5 s (60 ms of a vigorously shaken tool can look as still as rest)."""
 
 
-def _tare(stamps: NDArray[np.int64], forces: F64, torques: F64, *, frame: str) -> FTCalibration:
-    """The bias of the first static stretch, with the detectors of :data:`TARE_SEGMENTS` tried in turn."""
+def _tare_rest(stamps: NDArray[np.int64], forces: F64, torques: F64, *,
+               frame: str) -> tuple[FTCalibration, RestStretch]:
+    """The bias of the first rest stretch and the stretch, with the detectors of :data:`TARE_REST` in turn."""
     last: CalibrationError | None = None
-    for cfg in TARE_SEGMENTS:
+    short = len(stamps) > 0 and int(stamps[-1]) - int(stamps[0]) < TARE_SHORT_NS
+    for cfg in TARE_REST if short else TARE_REST[:1]:
         try:
-            return tare(stamps, forces, torques, frame=frame, config=cfg)
+            return tare_at_rest(stamps, forces, torques, frame=frame, config=cfg)
         except CalibrationError as exc:
             last = exc
     assert last is not None
     raise last
+
+
+def _tare(stamps: NDArray[np.int64], forces: F64, torques: F64, *, frame: str) -> FTCalibration:
+    """The bias of the first rest stretch (:func:`_tare_rest` without the stretch)."""
+    return _tare_rest(stamps, forces, torques, frame=frame)[0]
 
 
 @dataclass(frozen=True)
@@ -189,6 +199,10 @@ class ReplayReport:
     options: dict[str, Any]
     evaluation_s: float = 0.0
     """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
+    tare_rest: dict[str, Any] | None = None
+    """``--tare auto``: the rest stretch the bias came from (seconds from the wrench stream's first sample) and
+    how still it was (noise, trend and its t per axis, what ended it: :meth:`calibration.rest.RestStretch.to_dict`),
+    with the bias; None otherwise."""
 
     @property
     def realtime_factor_after_start(self) -> float:
@@ -257,19 +271,28 @@ static stretch (reading a wrench topic decompresses the log's chunks, depth imag
 
 
 def auto_tare(source: Any, topic: str) -> FTCalibration:
-    """The bias of the first static stretch of ``topic`` within the log's first 30 s (``--tare auto``).
+    """The bias of the first rest stretch of ``topic`` within the log's first 30 s (``--tare auto``)."""
+    return auto_tare_rest(source, topic)[0]
 
-    The same answer as reading all 30 s, sooner: a static stretch that the default detector finds, and that
-    ends more than a window before the end of a shorter read, is found the same way in the longer one (the
-    detector is local) and comes first there too; otherwise the read grows."""
-    first = TARE_SEGMENTS[0]
+
+def auto_tare_rest(source: Any, topic: str) -> tuple[FTCalibration, RestStretch, int]:
+    """:func:`auto_tare` with the rest stretch it used and the stamp (ns) of the stream's first sample.
+
+    The same answer as reading all 30 s, sooner: a rest stretch that the default detector ends on a change (a
+    trend, a level or noise change) more than a block before the end of a shorter read is found the same way in
+    the longer one (every decision of the detector depends only on the samples up to the block it tests);
+    otherwise the read grows."""
+    first = TARE_REST[0]
     short, full = TARE_READ_NS
     stamps, forces, torques, frame = _wrench_samples(source, topic, short)
-    segs = find_static_segments(stamps, forces, torques, config=first)
-    if segs and segs[0].stop_ns + first.window_ns + 100_000_000 < int(stamps[-1]):
-        return tare(stamps, forces, torques, frame=frame, config=first)
+    rest = find_rest(stamps, forces, torques, config=first)
+    if rest is not None and rest.ended_by == "change" and rest.stop_ns + 2 * first.block_ns < int(stamps[-1]):
+        cal = FTCalibration(bias_force_N=rest.mean_force_N, bias_torque_Nm=rest.mean_torque_Nm, frame=frame,
+                            n_segments=1)
+        return cal, rest, int(stamps[0])
     stamps, forces, torques, frame = _wrench_samples(source, topic, full)
-    return _tare(stamps, forces, torques, frame=frame)
+    cal, rest = _tare_rest(stamps, forces, torques, frame=frame)
+    return cal, rest, int(stamps[0])
 
 
 def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.int64], F64, F64, str]:
@@ -622,17 +645,20 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         selection = select_topics(source, opts.topics, require_wrench=False)
         ft = calib.ft if calib is not None else None
         tare_note = "calibration file [ft]" if ft is not None else "none (raw wrench)"
+        tare_rest: dict[str, Any] | None = None
         if ft is None and opts.tare == "auto" and selection.wrench is not None:
             try:
-                ft = auto_tare(source, selection.wrench)
+                ft, rest, rest_origin = auto_tare_rest(source, selection.wrench)
             except CalibrationError as exc:
                 raise ReplayError(
-                    f"{log}: --tare auto found no unloaded static stretch in {selection.wrench} ({exc}); "
+                    f"{log}: --tare auto found no unloaded rest stretch in {selection.wrench} ({exc}); "
                     "give an F/T calibration with --calib or use --tare off"
                 ) from exc
+            tare_rest = {**rest.to_dict(rest_origin), "bias_force_N": ft.bias_force_N.tolist(),
+                         "bias_torque_Nm": ft.bias_torque_Nm.tolist()}
             tare_note = (
-                f"auto: mean of {selection.wrench} over its first static stretch "
-                f"(bias {np.round(ft.bias_force_N, 3).tolist()} N)"
+                f"auto: mean of {selection.wrench} at rest over {rest.describe(rest_origin)} of the stream; "
+                f"bias {np.round(ft.bias_force_N, 3).tolist()} N"
             )
         elif ft is None:
             ft = FTCalibration(bias_force_N=np.zeros(3), bias_torque_Nm=np.zeros(3))
@@ -768,6 +794,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         outputs=outputs,
         options=_options_dict(opts),
         evaluation_s=evaluation_s,
+        tare_rest=tare_rest,
     )
     if opts.json_report is not None:
         atomic_write(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")

@@ -5,7 +5,10 @@ ground-truth sidecar ``.npz`` beside it, and returns a :class:`SessionInfo`.
 
 The scene (world frame: z up, metres; the table top is the plane z = 0):
 
-* A static robot holds a built-in tool (:mod:`virdo_est.dataset.tools`) by its handle in a two-finger gripper.
+* A static robot holds a built-in tool (:mod:`virdo_est.dataset.tools`) by its handle in a two-finger gripper;
+  or a user's tool (``SessionConfig.mesh_file`` + ``spec_file``, or ``dataset`` + ``object``) held where its
+  spec's ``[fixture]`` box says (the fingers close on the surface inside that box and occlude it), loaded at its
+  spec's load patches with their forces (``LoadConfig.spec_loads``).
   TF chain ``world → base → flange → ft_sensor → tool``; the ``tool`` frame is the tool's object (mesh)
   frame of docs/interfaces.md (handle along +x from x = 0). ``base → flange`` is on ``/tf`` (50 Hz by
   default), everything else on ``/tf_static`` (one message at the start; latched in ROS 1).
@@ -51,7 +54,7 @@ or dropped), S = surface vertices, all float64 unless stated:
 key                            shape            meaning
 =============================  ===============  ===========================================================
 format, version                ()               ``"virdo-est-session-truth"``, 1
-object, material               () str           built-in tool name, material name
+object, material               () str           tool name (built-in, or the spec's / dataset's name), material
 frame_time_ns                  (N,) int64       true capture time of each depth frame (log clock)
 frame_stamp_ns                 (N,) int64       ``header.stamp`` written for the frame (after jitter)
 frame_log_time_ns              (N,) int64       log time the image was written at (after jitter)
@@ -80,6 +83,13 @@ fem_reaction_N                 (N, 3)           the FEM's own fixture reaction (
 fem_reaction_moment_sensor_Nm  (N, 3)           FEM fixture reaction moment about the sensor origin, tool
                                                 frame axes (nominal configuration)
 station_points_m               (K, 3)           load-station patch centroids (nominal), tool frame
+station_cases                  (K,) int64       a user's tool: the load case (spec ``[[load]]`` index / dataset
+                                                BC) of each station; empty for a built-in tool
+station_forces_N               (K, 3)           a user's tool: each station's force at full load, tool frame
+                                                (empty for a built-in tool: one direction, ``contact_force_N``)
+fixture_box_m                  (6,)             the tool's fixture box [xmin, ymin, zmin, xmax, ymax, zmax]
+gripper_rendered               () bool          the gripper's palm and fingers are in the depth images
+tool_source                    () str           ``builtin``, ``spec`` (mesh + spec files) or ``dataset``
 ft_time_ns, ft_wrench          (M,), (M, 6)     every F/T sample's true time and the noiseless wrench
                                                 (bias + weight + contact), sensor frame
 ft_calibration_holds_ns        (P, 2) int64     [start, end) of each held calibration orientation (P may be 0)
@@ -253,6 +263,10 @@ class RigConfig:
     """Distance flange → sensor origin along the flange z axis."""
     sensor_yaw_deg: float = 30.0
     """Rotation of the sensor about the flange z axis."""
+    sensor_roll_deg: float = 0.0
+    """Rotation of the F/T sensor's frame about the tool axis (sensor z = tool x) against the tool: 0 puts sensor y
+    along tool y and sensor x along tool −z; 90 turns the sensor's x and y axes a quarter turn about the tool axis
+    (``T_sensor0_sensor = Rz(roll)``), so the wrench's x/y components are those of the tool frame turned by it."""
     grip_offset_m: float = 0.055
     """Distance sensor origin → tool origin (handle end) along the sensor z axis."""
     tf_rate_hz: float = 50.0
@@ -265,7 +279,7 @@ class RigConfig:
     ft_calibration_move_s: float = 0.5
     """Time to move between calibration orientations, seconds."""
     gripper: bool = True
-    """Render the gripper (palm and two fingers clamping the handle)."""
+    """Render the gripper (palm and two fingers clamping the handle: over the fixture box's stretch of the tool)."""
     table: bool = True
     """Render the table top (z = 0)."""
 
@@ -300,6 +314,19 @@ class LoadConfig:
     """Fraction over which the loaded contact moves along the path."""
     release_frac: float = 0.15
     """Fraction over which the load ramps down at the last station (unloaded after)."""
+    static_s: float | None = None
+    """Unloaded time at the start, seconds (overrides ``static_frac``; ``min_static_frames`` still holds)."""
+    ramp_s: float | None = None
+    """Duration of the load's ramp up at the first station, seconds (overrides ``ramp_frac``): e.g. 1.2 s for a
+    gentle ramp that a rest detector must not take for rest."""
+    spec_loads: tuple[int, ...] | None = None
+    """A user's tool (``SessionConfig.mesh_file`` / ``dataset``): the load cases the contact visits, in order, as
+    indices of the spec's ``[[load]]`` tables (= the dataset's BC numbers). None: the training loads of the
+    largest group of loads within 30° of one direction, ordered by distance from the fixture (a contact moving
+    out along the tool). Each station is loaded with its case's force (direction and magnitude; scaled to
+    ``peak_force_N`` when that is set), and between two stations the load is shared linearly between their
+    patches (itself an exact linear FEM load case); ``max_deflection_frac``, ``direction``, ``stations``,
+    ``patch_radius_m`` and the path fractions apply to built-in tools only."""
 
 
 @dataclass(frozen=True)
@@ -349,7 +376,18 @@ class SessionConfig:
     """Everything :func:`simulate_session` needs (defaults: a 20-frame spatula session as MCAP)."""
 
     object: str = "spatula"
-    """Built-in tool name (``virdo_est.dataset.tools.BUILTIN_TOOLS``)."""
+    """Built-in tool name (``virdo_est.dataset.tools.BUILTIN_TOOLS``); with ``dataset``, the dataset's object
+    (not used with ``mesh_file``: the spec names the tool)."""
+    mesh_file: str | None = None
+    """A user's tool: its surface mesh (STL/OBJ/PLY, metres, the tool frame = the mesh frame; with ``spec_file``),
+    tet-meshed at ``mesh_size_m`` (the spec's ``[mesh]`` size is for the dataset)."""
+    spec_file: str | None = None
+    """A user's tool: its TOML spec (material, ``[fixture]`` box = where the gripper holds it, ``[[load]]`` cases;
+    the format of ``virdo-est dataset make --mesh --spec``, :mod:`virdo_est.dataset.spec`)."""
+    dataset: str | None = None
+    """A dataset directory (``virdo-est dataset make``): the tool ``object`` as the dataset has it (its FEM mesh
+    ``<object>/fem_mesh.npz``, material and fixture box from the manifest, load cases from its BC files), built-in
+    or not; ``mesh_size_m`` does not apply (the dataset's mesh is used)."""
     frames: int = 20
     """Depth frames simulated (written or dropped)."""
     seed: int = 0
@@ -376,8 +414,17 @@ class SessionConfig:
     frame_names: FrameNames = field(default_factory=FrameNames)
     robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
 
+    @property
+    def user_tool(self) -> bool:
+        """The tool comes from a user's mesh + spec or from a dataset (not a built-in recipe)."""
+        return self.mesh_file is not None or self.spec_file is not None or self.dataset is not None
+
     def validate(self) -> None:
         """Raise :class:`~virdo_est.errors.ConfigError` naming the first bad field."""
+        if (self.mesh_file is None) != (self.spec_file is None):
+            raise ConfigError("a user's tool needs both mesh_file (--mesh) and spec_file (--spec)")
+        if self.dataset is not None and self.mesh_file is not None:
+            raise ConfigError("give either a dataset (--dataset) or a mesh and spec (--mesh/--spec), not both")
         if self.format not in FORMATS:
             raise ConfigError(f"format must be one of {', '.join(FORMATS)}, got {self.format!r}")
         if self.ros2_storage not in ("sqlite3", "mcap"):
@@ -431,6 +478,17 @@ class SessionConfig:
             raise ConfigError(f"load.stations must be >= 1, got {ld.stations}")
         if ld.peak_force_N is not None and not (np.isfinite(ld.peak_force_N) and ld.peak_force_N >= 0):
             raise ConfigError(f"load.peak_force_N must be a finite force >= 0, got {ld.peak_force_N}")
+        for key, secs in (("load.static_s", ld.static_s), ("load.ramp_s", ld.ramp_s)):
+            if secs is not None and not (np.isfinite(secs) and secs >= 0 and (key == "load.static_s" or secs > 0)):
+                raise ConfigError(f"{key} must be a finite number of seconds (ramp > 0, static >= 0), got {secs}")
+        if ld.spec_loads is not None and (
+            not ld.spec_loads or any(isinstance(k, bool) or not isinstance(k, int) or k < 0 for k in ld.spec_loads)
+        ):
+            raise ConfigError(f"load.spec_loads must be a non-empty list of load indices >= 0, got {ld.spec_loads!r}")
+        if ld.spec_loads is not None and not self.user_tool:
+            raise ConfigError("load.spec_loads (--loads) needs a user's tool (--mesh/--spec or --dataset)")
+        if not np.isfinite(rig.sensor_roll_deg):
+            raise ConfigError(f"rig.sensor_roll_deg must be finite, got {rig.sensor_roll_deg}")
         if not 0.0 <= ld.max_deflection_frac <= 0.3:
             raise ConfigError(f"load.max_deflection_frac must be in [0, 0.3], got {ld.max_deflection_frac}")
         if np.linalg.norm(ld.direction) == 0:
@@ -606,12 +664,16 @@ class _Rig:
     T_world_optical: F64
 
 
-def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
+def _make_rig(cfg: SessionConfig, tool_length_m: float, target_tool_m: F64 | None = None) -> _Rig:
+    """The TF chain and the camera; ``target_tool_m`` (3,): the point the camera aims at, tool frame (None: 65 %
+    along the tool axis from the origin, the built-in tools' framing)."""
     rig = cfg.rig
     R_wt = _rot("z", rig.tool_yaw_deg) @ _rot("y", rig.tool_pitch_deg)
     T_world_tool = _pose(R_wt, rig.tool_position_m)
     # tool x = sensor z (out of the flange), tool y = sensor y, tool z = -sensor x
     R_st = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    if rig.sensor_roll_deg:
+        R_st = _rot("z", -rig.sensor_roll_deg) @ R_st  # the sensor's frame turned by +roll about its z axis
     T_sensor_tool = _pose(R_st, (0.0, 0.0, rig.grip_offset_m))
     T_world_sensor = T_world_tool @ _inv(T_sensor_tool)
     T_flange_sensor = _pose(_rot("z", rig.sensor_yaw_deg), (0.0, 0.0, rig.sensor_offset_m))
@@ -622,7 +684,10 @@ def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
     target = (
         np.asarray(cam.target_m, dtype=np.float64)
         if cam.target_m is not None
-        else _apply(T_world_tool, np.array([[0.65 * tool_length_m, 0.0, 0.0]]))[0]
+        else _apply(
+            T_world_tool,
+            np.array([[0.65 * tool_length_m, 0.0, 0.0]]) if target_tool_m is None else target_tool_m[None, :],
+        )[0]
     )
     if cam.eye_m is not None:
         eye = np.asarray(cam.eye_m, dtype=np.float64)
@@ -647,9 +712,20 @@ def _make_rig(cfg: SessionConfig, tool_length_m: float) -> _Rig:
     )
 
 
-def _gripper_mesh(nominal: F64, grip_x: float) -> tuple[F64, npt.NDArray[np.int32]]:
-    """Palm and two fingers (tool frame) clamping the handle from above and below over x ∈ [0, grip_x]."""
-    handle = nominal[nominal[:, 0] <= grip_x]
+def _gripper_mesh(
+    nominal: F64,
+    grip_x: float,
+    *,
+    x0: float = 0.0,
+    held: npt.NDArray[np.bool_] | None = None,
+    palm_behind: bool = True,
+) -> tuple[F64, npt.NDArray[np.int32]]:
+    """Palm and two fingers (tool frame) clamping the handle from above and below over x ∈ [x0, grip_x].
+
+    ``held``: mask of the surface vertices the fingers close on (default: x <= grip_x); ``palm_behind``: the palm
+    behind the fingers' root (x < x0, for a grip at the handle's end), else on top of the upper finger (a grip in
+    the middle of the tool, which the palm must not cut)."""
+    handle = nominal[held] if held is not None else nominal[nominal[:, 0] <= grip_x]
     if len(handle) == 0:
         handle = nominal
     y0, y1 = handle[:, 1].min(), handle[:, 1].max()
@@ -657,10 +733,26 @@ def _gripper_mesh(nominal: F64, grip_x: float) -> tuple[F64, npt.NDArray[np.int3
     gap = 0.0005
     yc, half_w = 0.5 * (y0 + y1), max(0.5 * (y1 - y0), 0.012) + 0.003
     zc = 0.5 * (z0 + z1)
-    palm = _box_mesh((-0.045, yc - 0.04, zc - 0.035), (-0.005, yc + 0.04, zc + 0.035))
-    top = _box_mesh((-0.005, yc - half_w, z1 + gap), (grip_x, yc + half_w, z1 + gap + 0.012))
-    bottom = _box_mesh((-0.005, yc - half_w, z0 - gap - 0.012), (grip_x, yc + half_w, z0 - gap))
+    if palm_behind:
+        palm = _box_mesh((x0 - 0.045, yc - 0.04, zc - 0.035), (x0 - 0.005, yc + 0.04, zc + 0.035))
+    else:
+        palm = _box_mesh((x0 - 0.005, yc - 0.04, z1 + gap + 0.012), (grip_x, yc + 0.04, z1 + gap + 0.05))
+    top = _box_mesh((x0 - 0.005, yc - half_w, z1 + gap), (grip_x, yc + half_w, z1 + gap + 0.012))
+    bottom = _box_mesh((x0 - 0.005, yc - half_w, z0 - gap - 0.012), (grip_x, yc + half_w, z0 - gap))
     return _merge([palm, top, bottom])
+
+
+def _user_gripper(tool: Any) -> tuple[F64, npt.NDArray[np.int32]]:
+    """The gripper of a user's tool: the fingers close on the surface inside its fixture box (the spec's
+    ``[fixture]``), over that stretch along x; the palm behind them when the grip is at the tool's end."""
+    V0 = tool.surface_vertices_m
+    held = tool.fixture.contains(V0)
+    if not held.any():
+        raise SimulationError(f"the fixture box {tool.fixture.to_list()} of {tool.name!r} holds no surface vertex")
+    x0, x1 = float(V0[held, 0].min()), float(V0[held, 0].max())
+    grip_x = x1 - 0.005 if x1 - x0 > 0.01 else x1
+    at_end = x0 <= float(V0[:, 0].min()) + 1e-3
+    return _gripper_mesh(V0, grip_x, x0=x0, held=held, palm_behind=at_end)
 
 
 @dataclass(frozen=True)
@@ -683,6 +775,20 @@ class _Load:
     t_ramp: float
     t_move: float
     t_release: float
+    station_forces: F64 | None = None
+    """(K, 3) a user's tool: the force each station carries at full load (its load case's), tool frame; None: the
+    built-in path (one ``direction`` × ``peak_N`` everywhere)."""
+    station_cases: tuple[int, ...] = ()
+    """A user's tool: the load case (spec ``[[load]]`` index / dataset BC) of each station."""
+
+    def parts(self, mag: float, s: float) -> list[tuple[int, float, F64]]:
+        """(station, weight, force (3,) N on that station's patch) of the load at magnitude ``mag`` (N; a
+        fraction of full load for a user's tool) and station coordinate ``s``."""
+        ws = self.weights(s)
+        if self.station_forces is None:
+            f = mag * self.direction
+            return [(k, w, w * f) for k, w in ws]
+        return [(k, w, (mag * w) * self.station_forces[k]) for k, w in ws]
 
     def at(self, tau: npt.NDArray[np.float64]) -> tuple[F64, F64]:
         """Load magnitude (n,) N and station coordinate s (n,) in [0, K-1] at normalised times tau (n,)."""
@@ -773,9 +879,102 @@ class _CalibrationSchedule:
         return out
 
 
-def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
+def _phase_times(cfg: SessionConfig) -> tuple[float, float, float, float]:
+    """(t_static, t_ramp, t_move, t_release): the ends of the load's phases as fractions of the session."""
+    ld = cfg.load
+    n = cfg.frames
+    duration_s = n / cfg.camera.rate_hz
+    static = ld.static_frac if ld.static_s is None else ld.static_s / duration_s
+    ramp = ld.ramp_frac if ld.ramp_s is None else ld.ramp_s / duration_s
+    t_static = max(static, (ld.min_static_frames - 0.5) / n)
+    t_ramp = t_static + ramp
+    t_move = t_ramp + ld.move_frac
+    t_release = t_move + ld.release_frac
+    if t_release > 1.0 + 1e-9:
+        raise ConfigError(
+            f"with {n} frames ({duration_s:.2f} s) the {ld.min_static_frames} static frames and the load phases "
+            f"(static {t_static * duration_s:.2f} s, ramp {ramp * duration_s:.2f} s, move "
+            f"{ld.move_frac * duration_s:.2f} s, release {ld.release_frac * duration_s:.2f} s) do not fit; use more "
+            "frames or shorter phases"
+        )
+    return t_static, t_ramp, t_move, t_release
+
+
+def _station_basis(solver: Any, V0: F64, station_ids: list[npt.NDArray[np.int64]]) -> tuple[F64, F64, F64, F64]:
+    """Unit-force solves at each station: surface responses (K, 3, S, 3), reactions (K, 3, 3), reaction moments
+    about the origin (K, 3, 3), patch centroids (K, 3)."""
     from virdo_est.dataset.fem import Load
 
+    K = len(station_ids)
+    loads = [Load(ids, np.eye(3)[c]) for ids in station_ids for c in range(3)]
+    sols = solver.solve_batch(loads)
+    S = V0.shape[0]
+    responses = np.stack([s.surface_displacement_m for s in sols]).reshape(K, 3, S, 3)
+    reactions = np.stack([s.reaction_N for s in sols]).reshape(K, 3, 3).transpose(0, 2, 1)
+    moments = np.stack([s.reaction_moment_origin_Nm for s in sols]).reshape(K, 3, 3).transpose(0, 2, 1)
+    points = np.stack([V0[ids].mean(axis=0) for ids in station_ids])
+    return responses, reactions, moments, points
+
+
+@dataclass(frozen=True)
+class _Case:
+    """A load case of a user's tool: its index, patch (surface-node ids), force (3,) N (tool frame), split."""
+
+    index: int
+    ids: npt.NDArray[np.int64]
+    force_N: F64
+    split: str
+
+
+def _default_cases(cases: list[_Case], tool: Any) -> list[_Case]:
+    """The training cases of the largest group within 30° of one direction, ordered out from the fixture."""
+    pool = [c for c in cases if c.split == "train" and np.linalg.norm(c.force_N) > 0] or [
+        c for c in cases if np.linalg.norm(c.force_N) > 0
+    ]
+    if not pool:
+        raise SimulationError(f"every load case of {tool.name!r} has a zero force: nothing to load the session with")
+    d = np.stack([c.force_N / np.linalg.norm(c.force_N) for c in pool])
+    near = d @ d.T >= np.cos(np.deg2rad(30.0))
+    best = int(np.argmax(near.sum(axis=1)))  # ties: the first
+    group = [c for c, keep in zip(pool, near[best], strict=True) if keep]
+    V0 = tool.surface_vertices_m
+    held = tool.fixture.contains(V0)
+    grip = V0[held].mean(axis=0) if held.any() else V0.mean(axis=0)
+    return sorted(group, key=lambda c: (float(np.linalg.norm(V0[c.ids].mean(axis=0) - grip)), c.index))
+
+
+def _make_user_load(cfg: SessionConfig, tool: Any, solver: Any, cases: list[_Case]) -> _Load:
+    """Stations at the chosen load cases' patches, each with its case's force."""
+    ld = cfg.load
+    if ld.spec_loads is not None:
+        by_index = {c.index: c for c in cases}
+        bad = [k for k in ld.spec_loads if k not in by_index]
+        if bad:
+            raise ConfigError(
+                f"load.spec_loads: {tool.name!r} has no load case {bad[0]} (its cases are {sorted(by_index)})"
+            )
+        chosen = [by_index[k] for k in ld.spec_loads]
+    else:
+        chosen = _default_cases(cases, tool)
+    forces = np.stack([np.asarray(c.force_N, dtype=np.float64) for c in chosen])
+    if ld.peak_force_N is not None:
+        norms = np.linalg.norm(forces, axis=1)
+        if np.any(norms == 0):
+            raise ConfigError("load.peak_force_N cannot scale a load case whose force is zero")
+        forces = forces * (float(ld.peak_force_N) / norms)[:, None]
+    station_ids = [c.ids.astype(np.int64) for c in chosen]
+    responses, reactions, moments, points = _station_basis(solver, tool.surface_vertices_m, station_ids)
+    t_static, t_ramp, t_move, t_release = _phase_times(cfg)
+    mean_dir = forces.sum(axis=0)
+    norm = float(np.linalg.norm(mean_dir))
+    direction = mean_dir / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
+    return _Load(
+        station_ids, points, responses, reactions, moments, direction, 1.0, t_static, t_ramp, t_move, t_release,
+        station_forces=forces, station_cases=tuple(c.index for c in chosen),
+    )
+
+
+def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
     ld = cfg.load
     V0 = tool.surface_vertices_m
     normals = tool.surface_normals()
@@ -810,13 +1009,7 @@ def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
         h = V0[ids] @ direction
         ids = ids[h <= h.min() + 0.004]
         station_ids.append(ids.astype(np.int64))
-    loads = [Load(ids, np.eye(3)[c]) for ids in station_ids for c in range(3)]
-    sols = solver.solve_batch(loads)
-    S = V0.shape[0]
-    responses = np.stack([s.surface_displacement_m for s in sols]).reshape(K, 3, S, 3)
-    reactions = np.stack([s.reaction_N for s in sols]).reshape(K, 3, 3).transpose(0, 2, 1)
-    moments = np.stack([s.reaction_moment_origin_Nm for s in sols]).reshape(K, 3, 3).transpose(0, 2, 1)
-    points = np.stack([V0[ids].mean(axis=0) for ids in station_ids])
+    responses, reactions, moments, points = _station_basis(solver, V0, station_ids)
     if ld.peak_force_N is not None:
         peak = float(ld.peak_force_N)
     else:
@@ -824,16 +1017,7 @@ def _make_load(cfg: SessionConfig, tool: Any, solver: Any) -> _Load:
             float(np.linalg.norm(np.einsum("c,csk->sk", direction, responses[k]), axis=1).max()) for k in range(K)
         )
         peak = ld.max_deflection_frac * tool.length_m / max(per_newton, 1e-12)
-    n = cfg.frames
-    t_static = max(ld.static_frac, (ld.min_static_frames - 0.5) / n)
-    t_ramp = t_static + ld.ramp_frac
-    t_move = t_ramp + ld.move_frac
-    t_release = t_move + ld.release_frac
-    if t_release > 1.0:
-        raise ConfigError(
-            f"with {n} frames the {ld.min_static_frames} static frames and the load phases "
-            f"do not fit; use more frames or shorter phases"
-        )
+    t_static, t_ramp, t_move, t_release = _phase_times(cfg)
     return _Load(
         station_ids, points, responses, reactions, moments, direction, peak, t_static, t_ramp, t_move, t_release
     )
@@ -1107,6 +1291,57 @@ def _log_path(out: Path, fmt: str) -> Path:
     return out
 
 
+def _user_tool_and_cases(cfg: SessionConfig) -> tuple[Any, list[_Case]]:
+    """A user's tool (mesh + spec, or a dataset's object) and its load cases."""
+    from virdo_est.dataset.tools import Box, tool_from_tet_mesh
+
+    if cfg.dataset is not None:
+        from virdo_est.dataset.mesh import TetMesh
+        from virdo_est.dataset.store import load_dataset, read_npz
+        from virdo_est.errors import DatasetError
+
+        ds = load_dataset(cfg.dataset)
+        entry = ds.object(cfg.object)
+        box = entry.meta.get("fixture_box_m")
+        if box is None:
+            raise DatasetError(f"{ds.path}: object {entry.name!r} has no fixture_box_m in the manifest (rebuild it)")
+        mpath = ds.path / entry.name / "fem_mesh.npz"
+        if not mpath.is_file():
+            raise DatasetError(f"missing dataset file {mpath} (the FEM mesh of {entry.name!r})")
+        arr = read_npz(mpath, ("nodes", "tets", "size_m", "min_quality"))
+        tet = TetMesh(arr["nodes"].astype(np.float64), arr["tets"].astype(np.int64), float(arr["size_m"]),
+                      float(arr["min_quality"]))
+        tool = tool_from_tet_mesh(entry.name, tet, material=entry.material,
+                                  fixture=Box.from_list(box, what=f"{ds.path}: {entry.name}.fixture_box_m"))
+        S = tool.surface_vertices_m.shape[0]
+        cases = []
+        for b in ds.bcs:
+            if b.object != entry.name:
+                continue
+            with np.load(b.path, allow_pickle=False) as z:
+                if "contact_ids" not in z.files:
+                    raise DatasetError(f"{b.path}: no contact_ids array")
+                ids = np.asarray(z["contact_ids"], dtype=np.int64)
+            if ids.size == 0 or ids.min() < 0 or ids.max() >= S:
+                raise DatasetError(f"{b.path}: contact_ids do not index the {S} surface nodes of {mpath}")
+            cases.append(_Case(b.bc, ids, np.asarray(b.load_N, dtype=np.float64), b.split))
+        if not cases:
+            raise DatasetError(f"{ds.path}: object {entry.name!r} has no boundary condition")
+        return tool, cases
+    from dataclasses import replace as _replace
+
+    from virdo_est.dataset.build import _safe_name, plan_user
+    from virdo_est.dataset.spec import load_spec, user_tool
+
+    assert cfg.mesh_file is not None
+    assert cfg.spec_file is not None
+    spec = load_spec(cfg.spec_file, default_name=_safe_name(Path(cfg.mesh_file).stem))
+    tool = user_tool(cfg.mesh_file, _replace(spec, mesh_size_m=cfg.mesh_size_m))
+    plans = plan_user(tool, spec)
+    return tool, [_Case(p.bc, p.surface_ids.astype(np.int64), np.asarray(p.force_N, dtype=np.float64), p.split)
+                  for p in plans]
+
+
 def simulate_session(
     out: str | os.PathLike[str],
     *,
@@ -1140,14 +1375,24 @@ def simulate_session(
             raise ConfigError(f"unknown material {cfg.material!r}; known: {', '.join(MATERIALS)}")
         material = MATERIALS[cfg.material]
     t0 = time.perf_counter()
-    tool = build_tool(cfg.object, mesh=MeshConfig(size_m=cfg.mesh_size_m), material=material)
+    cases: list[_Case] = []
+    if cfg.user_tool:
+        tool, cases = _user_tool_and_cases(cfg)
+        if material is not None:
+            tool = tool.with_material(material)
+    else:
+        tool = build_tool(cfg.object, mesh=MeshConfig(size_m=cfg.mesh_size_m), material=material)
     timings["mesh"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     solver = ElasticModel(tool)
-    load = _make_load(cfg, tool, solver)
+    load = _make_user_load(cfg, tool, solver, cases) if cfg.user_tool else _make_load(cfg, tool, solver)
     timings["fem"] = time.perf_counter() - t0
 
-    rig = _make_rig(cfg, tool.length_m)
+    target = None
+    if cfg.user_tool:  # aim at 65 % along the tool's extent in x, on its bounding box's centre line
+        lo_b, hi_b = tool.surface_vertices_m.min(axis=0), tool.surface_vertices_m.max(axis=0)
+        target = np.array([lo_b[0] + 0.65 * (hi_b[0] - lo_b[0]), 0.5 * (lo_b[1] + hi_b[1]), 0.5 * (lo_b[2] + hi_b[2])])
+    rig = _make_rig(cfg, tool.length_m, target)
     names = cfg.frame_names
     topics = cfg.topics
     V0 = tool.surface_vertices_m
@@ -1183,12 +1428,17 @@ def simulate_session(
         written[rng_drop.choice(n, size=n_drop, replace=False)] = False
 
     # --- the load and the wrench at any time ---
-    def contact_state(t_ns: npt.NDArray[np.int64]) -> tuple[F64, F64, F64, list[list[tuple[int, float]]]]:
+    Parts = list[list[tuple[int, float, F64]]]  # per sample: (station, weight, force on its patch)
+
+    def contact_state(t_ns: npt.NDArray[np.int64]) -> tuple[F64, F64, F64, Parts]:
         tau = (t_ns - start) / duration
         mag, s = load.at(tau)
-        forces = mag[:, None] * load.direction[None, :]
-        wts = [load.weights(float(si)) for si in s]
-        pts_nom = np.stack([sum(w * load.station_points[k] for k, w in ws) for ws in wts])
+        wts = [load.parts(float(m), float(si)) for m, si in zip(mag, s, strict=True)]
+        if load.station_forces is None:
+            forces = mag[:, None] * load.direction[None, :]
+        else:
+            forces = np.stack([sum((f for _, _, f in ws), np.zeros(3)) for ws in wts]) if wts else np.zeros((0, 3))
+        pts_nom = np.stack([sum(w * load.station_points[k] for k, w, _ in ws) for ws in wts])
         return forces, pts_nom, mag, wts
 
     R_st, t_st = rig.T_sensor_tool[:3, :3], rig.T_sensor_tool[:3, 3]
@@ -1204,52 +1454,70 @@ def simulate_session(
 
     bias = np.concatenate([np.asarray(cfg.ft.bias_force_N, float), np.asarray(cfg.ft.bias_torque_Nm, float)])
 
-    def contact_points_deformed(forces: F64, wts: list[list[tuple[int, float]]]) -> F64:
-        """Deformed patch centroids (n, 3), tool frame: each station's patch moved by the whole load."""
-        out_p = np.zeros((len(wts), 3))
-        for i, ws in enumerate(wts):
-            for k, wk in ws:
+    def patch_centroids(wts: Parts) -> list[list[F64]]:
+        """Per sample, each loaded station's deformed patch centroid (3,), tool frame (moved by the whole load)."""
+        out_c: list[list[F64]] = []
+        for ws in wts:
+            row = []
+            for k, _, _ in ws:
                 ids = load.station_ids[k]
-                disp = sum(np.einsum("c,cqk->qk", forces[i] * w2, load.responses[k2][:, ids]) for k2, w2 in ws)
-                out_p[i] += wk * (V0[ids] + disp).mean(axis=0)
+                disp = sum(np.einsum("c,cqk->qk", f2, load.responses[k2][:, ids]) for k2, _, f2 in ws)
+                row.append((V0[ids] + disp).mean(axis=0))
+            out_c.append(row)
+        return out_c
+
+    def contact_points_deformed(wts: Parts, centroids: list[list[F64]]) -> F64:
+        """Deformed contact points (n, 3), tool frame: the patch centroids blended by the stations' weights."""
+        out_p = np.zeros((len(wts), 3))
+        for i, (ws, cs) in enumerate(zip(wts, centroids, strict=True)):
+            for (_, wk, _), c in zip(ws, cs, strict=True):
+                out_p[i] += wk * c
         return out_p
 
-    def sensor_contact_wrench(forces: F64, pts: F64) -> F64:
+    def sensor_contact_wrench(forces: F64, pts: F64, wts: Parts, centroids: list[list[F64]]) -> F64:
         f_s = forces @ R_st.T
-        p_s = pts @ R_st.T + t_st
-        return np.concatenate([f_s, np.cross(p_s, f_s)], axis=1)
+        if load.station_forces is None:  # one direction: the blended point's moment is the patches' sum
+            p_s = pts @ R_st.T + t_st
+            return np.concatenate([f_s, np.cross(p_s, f_s)], axis=1)
+        tau_s = np.zeros_like(f_s)  # patches with their own forces: the sum of each patch's moment
+        for i, (ws, cs) in enumerate(zip(wts, centroids, strict=True)):
+            for (_, _, f), c in zip(ws, cs, strict=True):
+                tau_s[i] += np.cross(R_st @ c + t_st, R_st @ f)
+        return np.concatenate([f_s, tau_s], axis=1)
 
     # F/T stream (noiseless truth + noise)
     ft_forces, _, _, ft_wts = contact_state(ft_t)
-    ft_pts = contact_points_deformed(ft_forces, ft_wts)
-    ft_true = bias[None, :] + weight_wrench(ft_t) + sensor_contact_wrench(ft_forces, ft_pts)
+    ft_cents = patch_centroids(ft_wts)
+    ft_pts = contact_points_deformed(ft_wts, ft_cents)
+    ft_true = bias[None, :] + weight_wrench(ft_t) + sensor_contact_wrench(ft_forces, ft_pts, ft_wts, ft_cents)
     noise_sd = np.array([cfg.ft.noise_force_N] * 3 + [cfg.ft.noise_torque_Nm] * 3)
     ft_meas = ft_true + rng_ft.standard_normal(ft_true.shape) * noise_sd
 
     # per-frame truth
     fr_forces, fr_pts_nom, fr_mag, fr_wts = contact_state(frame_t)
-    fr_pts = contact_points_deformed(fr_forces, fr_wts)
-    fr_wrench = sensor_contact_wrench(fr_forces, fr_pts)
+    fr_cents = patch_centroids(fr_wts)
+    fr_pts = contact_points_deformed(fr_wts, fr_cents)
+    fr_wrench = sensor_contact_wrench(fr_forces, fr_pts, fr_wts, fr_cents)
     fem_reaction = np.zeros((n, 3))
     fem_moment_origin = np.zeros((n, 3))
     for i, ws in enumerate(fr_wts):
-        for k, w in ws:
-            fem_reaction[i] += load.reactions[k] @ (w * fr_forces[i])
-            fem_moment_origin[i] += load.reaction_moments[k] @ (w * fr_forces[i])
+        for k, _, f in ws:
+            fem_reaction[i] += load.reactions[k] @ f
+            fem_moment_origin[i] += load.reaction_moments[k] @ f
     # moment about the sensor origin, tool axes: M_p = M_0 - p × R, p = sensor origin in the tool frame
     sensor_in_tool = _inv(rig.T_sensor_tool)[:3, 3]
     fem_moment_sensor = fem_moment_origin - np.cross(sensor_in_tool[None, :], fem_reaction)
 
     def deformed(i: int) -> F64:
         disp = np.zeros_like(V0)
-        for k, w in fr_wts[i]:
-            disp += np.einsum("c,csk->sk", w * fr_forces[i], load.responses[k])
+        for k, _, f in fr_wts[i]:
+            disp += np.einsum("c,csk->sk", f, load.responses[k])
         return V0 + disp
 
     # --- static scene meshes (world frame) ---
     static_meshes: list[tuple[F64, npt.NDArray[np.int32]]] = []
     if cfg.rig.gripper:
-        gV, gF = _gripper_mesh(V0, float(tool.fixture.hi[0]) - 0.005)
+        gV, gF = _user_gripper(tool) if cfg.user_tool else _gripper_mesh(V0, float(tool.fixture.hi[0]) - 0.005)
         static_meshes.append((_apply(rig.T_world_tool, gV), gF))
     if cfg.rig.table:
         static_meshes.append(_box_mesh((-0.5, -0.8, -0.04), (1.3, 0.8, 0.0)))
@@ -1373,7 +1641,7 @@ def simulate_session(
         truth: dict[str, Any] = {
             "format": np.array("virdo-est-session-truth"),
             "version": np.array(1, dtype=np.int64),
-            "object": np.array(cfg.object),
+            "object": np.array(tool.name),
             "material": np.array(solver.material.name),
             "frame_time_ns": frame_t,
             "frame_stamp_ns": frame_stamp,
@@ -1399,6 +1667,13 @@ def simulate_session(
             "fem_reaction_N": fem_reaction,
             "fem_reaction_moment_sensor_Nm": fem_moment_sensor,
             "station_points_m": load.station_points,
+            "station_cases": np.asarray(load.station_cases, dtype=np.int64),
+            "station_forces_N": (
+                load.station_forces if load.station_forces is not None else np.zeros((0, 3), dtype=np.float64)
+            ),
+            "fixture_box_m": np.asarray(tool.fixture.to_list(), dtype=np.float64),
+            "gripper_rendered": np.array(bool(cfg.rig.gripper)),
+            "tool_source": np.array("dataset" if cfg.dataset is not None else "spec" if cfg.mesh_file else "builtin"),
             "ft_time_ns": ft_t,
             "ft_calibration_holds_ns": schedule.holds_ns,
             "ft_calibration_rotations": schedule.rotations,
@@ -1453,13 +1728,15 @@ def simulate_session(
         log_path=log_path,
         truth_path=truth_path,
         format=cfg.format,
-        object=cfg.object,
+        object=tool.name,
         frames=n,
         depth_frames_written=int(written.sum()),
         message_counts=dict(writer.counts),
         start_ns=min(all_log),
         end_ns=max(all_log),
-        peak_force_N=float(load.peak_N),
+        peak_force_N=float(
+            load.peak_N if load.station_forces is None else np.linalg.norm(load.station_forces, axis=1).max()
+        ),
         max_deflection_m=float(truth["max_deflection_m"].max()),
         wall_s=time.perf_counter() - t_wall,
         timings_s=timings,

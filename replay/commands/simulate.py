@@ -27,7 +27,7 @@ def _topic_overrides(values: tuple[str, ...]) -> dict[str, str]:
 def build_config(
     *,
     fmt: str,
-    obj: str,
+    obj: str | None,
     frames: int,
     seed: int,
     depth_encoding: str,
@@ -39,13 +39,26 @@ def build_config(
     overwrite: bool,
     ft_calibration_poses: int = 0,
     depth_transport: str = "raw",
+    mesh: Path | None = None,
+    spec: Path | None = None,
+    dataset: Path | None = None,
+    loads: str | None = None,
+    gripper: bool = True,
+    sensor_roll: float = 0.0,
+    static_s: float | None = None,
+    ramp_s: float | None = None,
+    peak_force: float | None = None,
 ) -> SessionConfig:
     """The :class:`SessionConfig` the command line describes (defaults elsewhere)."""
     base = SessionConfig()
+    obj = _object_name(obj, mesh=mesh, spec=spec, dataset=dataset)
     cfg = replace(
         base,
         format=cast("LogFormat", fmt),
         object=obj,
+        mesh_file=None if mesh is None else str(mesh),
+        spec_file=None if spec is None else str(spec),
+        dataset=None if dataset is None else str(dataset),
         frames=frames,
         seed=seed,
         overwrite=overwrite,
@@ -55,11 +68,48 @@ def build_config(
             base.robustness, drop_depth_fraction=drop_depth, jitter_ms=jitter_ms, extra_topics=extra_topics
         ),
         topics=replace(base.topics, **_topic_overrides(topics)),
-        rig=replace(base.rig, ft_calibration_poses=ft_calibration_poses),
+        rig=replace(base.rig, ft_calibration_poses=ft_calibration_poses, gripper=gripper,
+                    sensor_roll_deg=sensor_roll),
+        load=replace(base.load, static_s=static_s, ramp_s=ramp_s, peak_force_N=peak_force,
+                     spec_loads=_load_indices(loads)),
     )
     if mesh_size is not None:
         cfg = replace(cfg, mesh_size_m=mesh_size)
     return cfg
+
+
+def _object_name(obj: str | None, *, mesh: Path | None, spec: Path | None, dataset: Path | None) -> str:
+    """The ``--object`` a tool source implies: a built-in (default spatula), the dataset's only object, or none
+    with a mesh + spec (the spec names the tool)."""
+    if (mesh is None) != (spec is None):
+        raise ConfigError("--mesh and --spec go together (the user's surface mesh and its TOML spec)")
+    if mesh is not None:
+        if dataset is not None:
+            raise ConfigError("give either --dataset DIR --object NAME or --mesh FILE --spec FILE, not both")
+        if obj is not None:
+            raise ConfigError("--object does not apply with --mesh/--spec: the spec's name names the tool")
+        return SessionConfig().object
+    if dataset is not None and obj is None:
+        from virdo_est.dataset.store import load_dataset
+
+        names = [o.name for o in load_dataset(dataset).objects]
+        if len(names) != 1:
+            raise ConfigError(f"dataset {dataset} holds {len(names)} objects ({', '.join(names)}): choose one with "
+                              "--object")
+        return names[0]
+    return obj if obj is not None else SessionConfig().object
+
+
+def _load_indices(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        out = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"--loads expects comma-separated load indices such as 0,3,5, got {text!r}") from None
+    if not out:
+        raise ConfigError(f"--loads expects comma-separated load indices such as 0,3,5, got {text!r}")
+    return out
 
 
 @click.command("simulate")
@@ -72,7 +122,25 @@ def build_config(
     show_default=True,
     help="ROS 2 MCAP file, ROS 1 .bag or ROS 2 bag folder.",
 )
-@click.option("--object", "obj", default="spatula", show_default=True, help="Built-in tool name.")
+@click.option("--object", "obj", default=None,
+              help="Built-in tool name (default spatula), or the object of --dataset (default: its only one).")
+@click.option("--mesh", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A user's tool: its surface mesh (STL/OBJ/PLY, metres; the tool frame is the mesh frame).")
+@click.option("--spec", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              help="A user's tool: its TOML spec (material, [fixture] = where the gripper holds it, [[load]]s).")
+@click.option("--dataset", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="A dataset directory (dataset make): simulate its --object with its FEM mesh and load cases.")
+@click.option("--loads", metavar="I,J,...",
+              help="User's tool: the load cases ([[load]] indices / BC numbers) the contact visits, in order "
+                   "(default: the largest group of training loads within 30 degrees of one direction).")
+@click.option("--no-gripper", is_flag=True, help="Do not render the gripper's palm and fingers.")
+@click.option("--sensor-roll", type=float, default=0.0, show_default=True,
+              help="Turn the F/T sensor's frame about the tool axis by this many degrees.")
+@click.option("--static-s", type=click.FloatRange(min=0.0), help="Unloaded seconds at the start (default 20 %%).")
+@click.option("--ramp-s", type=click.FloatRange(min=0.0, min_open=True),
+              help="Seconds over which the load ramps up (default 20 %% of the session).")
+@click.option("--peak-force", type=click.FloatRange(min=0.0),
+              help="Peak load, N (user's tool: each load case's force scaled to it; default: the cases' forces).")
 @click.option("--frames", type=click.IntRange(min=2), default=20, show_default=True, help="Depth frames (30 Hz).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random stream.")
 @click.option(
@@ -124,7 +192,7 @@ def command(
     out: Path,
     *,
     fmt: str,
-    obj: str,
+    obj: str | None,
     frames: int,
     seed: int,
     depth_encoding: str,
@@ -136,6 +204,15 @@ def command(
     mesh_size: float | None,
     ft_calibration_poses: int,
     overwrite: bool,
+    mesh: Path | None,
+    spec: Path | None,
+    dataset: Path | None,
+    loads: str | None,
+    no_gripper: bool,
+    sensor_roll: float,
+    static_s: float | None,
+    ramp_s: float | None,
+    peak_force: float | None,
 ) -> None:
     """Write a synthetic session OUT (+ OUT's .truth.npz sidecar): a robot holds a tool, a load deforms it."""
     cfg = build_config(
@@ -152,6 +229,15 @@ def command(
         mesh_size=mesh_size,
         overwrite=overwrite,
         ft_calibration_poses=ft_calibration_poses,
+        mesh=mesh,
+        spec=spec,
+        dataset=dataset,
+        loads=loads,
+        gripper=not no_gripper,
+        sensor_roll=sensor_roll,
+        static_s=static_s,
+        ramp_s=ramp_s,
+        peak_force=peak_force,
     )
     from tqdm import tqdm
 
