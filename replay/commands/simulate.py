@@ -74,6 +74,8 @@ def build_config(
                      spec_loads=_load_indices(loads)),
     )
     if mesh_size is not None:
+        if dataset is not None:
+            raise ConfigError("--mesh-size does not apply with --dataset (the dataset's own FEM mesh is used)")
         cfg = replace(cfg, mesh_size_m=mesh_size)
     return cfg
 
@@ -214,7 +216,11 @@ def command(
     ramp_s: float | None,
     peak_force: float | None,
 ) -> None:
-    """Write a synthetic session OUT (+ OUT's .truth.npz sidecar): a robot holds a tool, a load deforms it."""
+    """Write a synthetic session OUT (+ OUT's .truth.npz sidecar): a robot holds a tool, a load deforms it.
+
+    The tool is a built-in (--object), a user's (--mesh FILE --spec SPEC.toml: held over the spec's [fixture] box,
+    loaded at its [[load]] patches with their forces), or a dataset's object (--dataset DIR [--object NAME]: its FEM
+    mesh and load cases)."""
     cfg = build_config(
         fmt=fmt,
         obj=obj,

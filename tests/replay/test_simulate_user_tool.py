@@ -203,9 +203,9 @@ def test_cli_mesh_spec_and_dataset_routes(tools: dict[str, UserTool], tmp_path: 
 
     tool = tools["blade"]
     runner = CliRunner()
-    common = ["--frames", "12", "--mesh-size", str(MESH), "--no-gripper", "--loads", "3,1", "--peak-force", "0.7"]
+    common = ["--frames", "12", "--no-gripper", "--loads", "3,1", "--peak-force", "0.7"]
     r = runner.invoke(main, ["simulate", str(tmp_path / "a"), "--mesh", str(tool.mesh), "--spec", str(tool.spec),
-                             *common])
+                             "--mesh-size", str(MESH), *common])
     assert r.exit_code == 0, r.output
     assert "wide_blade" in r.output
     za = np.load(tmp_path / "a.truth.npz")
@@ -234,6 +234,7 @@ def test_cli_mesh_spec_and_dataset_routes(tools: dict[str, UserTool], tmp_path: 
         (["--mesh", str(tool.mesh)], "--spec"),
         (["--mesh", str(tool.mesh), "--spec", str(tool.spec), "--object", "x"], "--object"),
         (["--dataset", str(data), "--object", "nope"], "nope"),
+        (["--dataset", str(data), "--mesh-size", "0.004"], "--mesh-size"),
         (["--mesh", str(tool.mesh), "--spec", str(tool.spec), "--loads", "0,99"], "99"),
     ):
         r = runner.invoke(main, ["simulate", str(tmp_path / "bad"), "--frames", "12", *args])
@@ -242,3 +243,29 @@ def test_cli_mesh_spec_and_dataset_routes(tools: dict[str, UserTool], tmp_path: 
         assert "Traceback" not in r.output
     with pytest.raises(VirdoError, match="--loads"):
         SessionConfig(load=LoadConfig(spec_loads=(0,))).validate()
+
+
+def test_replay_report_says_which_rest_stretch_the_tare_used(blade_ros2: SessionInfo, tmp_path: Path) -> None:
+    """``--tare auto``'s summary line and the JSON report's ``tare_rest``: the unloaded first second, how still."""
+    import json
+
+    from replay.commands.replay import _summary_table
+    from replay.pipeline import ReplayOptions, replay_log
+
+    report = replay_log(blade_ros2.log_path, ReplayOptions(object_name="spatula", object_frame="tool", max_frames=2,
+                                                           progress=False, json_report=tmp_path / "r.json",
+                                                           use_truth=False))
+    rest = report.tare_rest
+    assert rest is not None
+    assert rest["start_s"] == 0.0
+    assert 0.5 < rest["stop_s"] < 1.05
+    assert rest["ended_by"] == "change"
+    assert max(rest["noise_force_N"]) == pytest.approx(NOISE_N, rel=0.3)
+    assert rest["trend_t_max"] <= 4.0
+    z = _truth(blade_ros2)
+    np.testing.assert_allclose(rest["bias_force_N"], z["ft_wrench"][0, :3], atol=0.3 * NOISE_N)
+    assert json.loads((tmp_path / "r.json").read_text())["tare_rest"]["samples"] == rest["samples"]
+    line = next(ln for ln in _summary_table(report).splitlines() if ln.startswith("F/T compensation"))
+    assert "at rest over 0.00-" in line
+    assert "noise" in line
+    assert "trend" in line
