@@ -87,6 +87,8 @@ class ReplayOptions:
     """Look for the sidecar next to the log when ``truth`` is None."""
     max_frames: int | None = None
     """Stop after this many frames (None: all)."""
+    exclude_fixture: bool = True
+    """Drop the points of the gripper's fixture region (the model file's fixture box) from every cloud."""
     crop_margin_m: float = 0.03
     """Margin around the nominal shape's bounding box of the default crop box (m); the deflection of the tool
     must stay inside it."""
@@ -199,6 +201,10 @@ class ReplayReport:
     options: dict[str, Any]
     evaluation_s: float = 0.0
     """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
+    crop_exclusion: str = ""
+    """What the default crop excluded (the gripper's fixture region), or why nothing."""
+    model_notes: list[str] = field(default_factory=list)
+    """Problems of the model file itself (``virdo_est.evaluate.model_notes``)."""
     tare_rest: dict[str, Any] | None = None
     """``--tare auto``: the rest stretch the bias came from (seconds from the wrench stream's first sample) and
     how still it was (noise, trend and its t per axis, what ended it: :meth:`calibration.rest.RestStretch.to_dict`),
@@ -251,18 +257,31 @@ def default_crop_box(nominal_m: F64, *, frame: str, margin_m: float) -> CropBox:
     return CropBox.from_bounds(lo - pad, hi + pad, frame=frame)
 
 
-def default_exclusions(object_name: str, *, frame: str, margin_m: float = 0.01) -> tuple[CropBox, ...]:
-    """Regions of the crop box that hold the gripper, not the tool: for a built-in tool its fixture (the clamped
-    stretch of the handle) extended by ``margin_m`` along the handle; none for a user's tool (give
-    ``[[crop.exclude]]`` boxes in the calibration file)."""
-    from virdo_est.dataset.tools import BUILTIN_TOOLS
+def default_exclusions(
+    info: Any, *, frame: str, margin_m: float = 0.01, reach_m: float = 0.05
+) -> tuple[tuple[CropBox, ...], str]:
+    """The region that holds the gripper, not the tool, in the object frame, and a line saying where it came
+    from: the fixture box of the model file (``ObjectInfo.fixture_box_m``: the spec's ``[fixture]`` or the
+    built-in recipe's; for older model files of a built-in tool, the recipe's), as a slab across the whole
+    cross-section over the fixture's stretch of the handle, extended by ``margin_m`` towards the tip and by
+    ``margin_m + reach_m`` past the handle's end (the fingers and the flange). None when the model records no
+    fixture box (give ``[[crop.exclude]]`` boxes in the calibration file)."""
+    box = getattr(info, "fixture_box_m", None)
+    source = "the model file's fixture box"
+    if box is None:
+        from virdo_est.dataset.tools import BUILTIN_TOOLS
 
-    recipe = BUILTIN_TOOLS.get(object_name)
-    if recipe is None:
-        return ()
-    lo = np.asarray(recipe.fixture.lo, dtype=np.float64) - np.array([margin_m + 0.05, 0.0, 0.0])
-    hi = np.asarray(recipe.fixture.hi, dtype=np.float64) + np.array([margin_m, 0.0, 0.0])
-    return (CropBox.from_bounds(lo, hi, frame=frame),)
+        recipe = BUILTIN_TOOLS.get(getattr(info, "name", ""))
+        if recipe is None:
+            return (), "none (the model file records no fixture box; add [[crop.exclude]] boxes)"
+        box = [*recipe.fixture.lo, *recipe.fixture.hi]
+        source = "the built-in recipe's fixture box"
+    box = np.asarray(box, dtype=np.float64)
+    big = 10.0  # m: across the whole crop box
+    lo = np.array([box[0] - margin_m - reach_m, -big, -big])
+    hi = np.array([box[3] + margin_m, big, big])
+    return ((CropBox.from_bounds(lo, hi, frame=frame),),
+            f"gripper excluded: x in [{lo[0]:.3f}, {hi[0]:.3f}] m of frame {frame!r} ({source})")
 
 
 TARE_READ_NS = (3_000_000_000, 30_000_000_000)
@@ -467,12 +486,19 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         true_d = z["deflection_m"]
         nominal = np.asarray(z["nominal_vertices_m"], dtype=np.float64)
         tip = int(z["tip_vertex"])
+        loaded = np.asarray(z["frame_loaded"], dtype=bool) if "frame_loaded" in z.files else None
+        true_faces = np.asarray(z["faces"], dtype=np.int64) if "faces" in z.files else None
+        true_mesh_v = z["vertices_m"]
     by_time = {int(t): i for i, t in enumerate(log_times) if written is None or written[i]}
     cds: list[float] = []
     derr: list[float] = []
     terr: list[float] = []
     tip_true: list[float] = []
     nn: NDArray[np.int64] | None = None
+    surf_sq: list[float] = []
+    nominal_sq: list[float] = []
+    is_loaded: list[bool] = []
+    tip_est: list[float] = []
     n_flagged = 0
     for r in results:
         est = r.estimate
@@ -497,6 +523,14 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         derr.append(float(np.linalg.norm(ed - td, axis=1).mean()))
         terr.append(float(np.linalg.norm(ed[tip] - td[tip])))
         tip_true.append(float(np.linalg.norm(td[tip])))
+        # the estimated surface's distance to the true surface (its triangles), and the undeformed shape's
+        if true_faces is not None:
+            d_est, d_nom = _distances_to_mesh(np.asarray(true_mesh_v[i], np.float64), true_faces,
+                                              verts, verts - np.asarray(est.deflection_m, dtype=np.float64))
+            surf_sq.append(float(np.mean(d_est**2)))
+            nominal_sq.append(float(np.mean(d_nom**2)))
+        is_loaded.append(True if loaded is None else bool(loaded[i]))
+        tip_est.append(float(np.linalg.norm(np.asarray(est.tip_deflection_m, dtype=np.float64))))
     if not cds:
         raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
     return {
@@ -507,7 +541,45 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         "deflection_err_m_mean": float(np.mean(derr)),
         "tip_deflection_err_m_mean": float(np.mean(terr)),
         "tip_deflection_m_mean": float(np.mean(tip_true)),
+        **_deflection_accuracy(terr=np.array(terr), tip_true=np.array(tip_true), tip_est=np.array(tip_est),
+                               loaded=np.array(is_loaded), surf_sq=np.array(surf_sq),
+                               nominal_sq=np.array(nominal_sq)),
     }
+
+
+def _deflection_accuracy(
+    *, terr: F64, tip_true: F64, tip_est: F64, loaded: NDArray[np.bool_], surf_sq: F64, nominal_sq: F64
+) -> dict[str, float]:
+    """The figures a user reads, per frame arrays in metres: over loaded frames the tip error and its
+    fraction of the true tip deflection (a ratio of means); over unloaded frames the mean estimated tip
+    deflection (the bend at rest, 0 for an elastic tool); the RMS distance of the estimated mesh's vertices to
+    the true deformed mesh's triangles, and of the undeformed mesh's vertices (what assuming no deformation
+    would give). NaN where no frame."""
+    nan = float("nan")
+    on = loaded
+    off = ~loaded
+    return {
+        "frames_loaded": float(on.sum()),
+        "tip_deflection_err_m_loaded": float(terr[on].mean()) if on.any() else nan,
+        "tip_deflection_m_loaded": float(tip_true[on].mean()) if on.any() else nan,
+        "tip_deflection_err_frac": float(terr[on].mean() / tip_true[on].mean())
+        if on.any() and tip_true[on].mean() > 0 else nan,
+        "bend_at_rest_m_mean": float(tip_est[off].mean()) if off.any() else nan,
+        "surface_err_m_rms": float(np.sqrt(surf_sq.mean())) if len(surf_sq) else nan,
+        "nominal_surface_err_m_rms": float(np.sqrt(nominal_sq.mean())) if len(nominal_sq) else nan,
+    }
+
+
+def _distances_to_mesh(V: F64, F: NDArray[np.int64], *points: F64) -> list[F64]:
+    """Exact point-to-triangle distances (m) of each point set (N, 3) to the mesh (V, F) (open3d's
+    RaycastingScene)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(F, np.uint32)))
+    return [scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(p, np.float32))).numpy().astype(np.float64)
+            for p in points]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -600,6 +672,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     from replay.topics import select_topics
     from virdo_est.estimator import Estimator, EstimatorConfig
     from virdo_est.model.io import load_model
+    from virdo_est.model.virdo import model_notes
 
     opts = options
     log = log_path
@@ -633,12 +706,16 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
     calib_file = calib or CalibrationFile()
     if calib_file.crop is None:
         calib_file = calib_file.with_section(
-            crop=CropSection(
-                box=default_crop_box(nominal_m, frame=object_frame, margin_m=opts.crop_margin_m),
-                exclude=default_exclusions(obj_name, frame=object_frame),
-            )
+            crop=CropSection(box=default_crop_box(nominal_m, frame=object_frame, margin_m=opts.crop_margin_m))
         )
-    pre_config = PreprocessConfig(object_frame=object_frame)
+    fixture_boxes: tuple[CropBox, ...] = ()
+    if not opts.exclude_fixture:
+        exclusion_note = "off (--no-fixture-exclusion)"
+    elif calib_file.crop is not None and not calib_file.crop.exclude_fixture:
+        exclusion_note = "off ([crop] exclude_fixture = false)"
+    else:
+        fixture_boxes, exclusion_note = default_exclusions(info, frame=object_frame)
+    pre_config = PreprocessConfig(object_frame=object_frame, exclude_object=fixture_boxes)
 
     results: list[FrameResult] = []
     with open_log(log) as source:
@@ -788,6 +865,8 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         model=str(opts.model),
         smooth=opts.smooth,
         tare=tare_note,
+        crop_exclusion=exclusion_note,
+        model_notes=model_notes(model),
         topics=selection.as_dict(),
         flags={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
         accuracy=accuracy,
