@@ -16,8 +16,8 @@ JSON report's ``flags``), the surface error (RMS distance of the estimated surfa
 ``/virdo_est/surface``, to the true deformed surface of the sidecar, mm), the same for the undeformed shape (the
 model's nominal shape, i.e. assuming no deformation; and the true nominal shape), the tip-deflection error against
 the true tip deflection (loaded frames; the estimate at the model vertex nearest the true tip, as replay's accuracy
-block does), the bend estimated at rest (mean estimated tip deflection over the unloaded frames), the real-time
-factor, and the wall time of ``dataset make`` and ``train``.
+block does: its own figures are printed beside, as a check), the bend estimated at rest (mean estimated tip
+deflection over the unloaded frames), the real-time factor, and the wall time of ``dataset make`` and ``train``.
 
     python benchmarks/user_tools.py --out /tmp/ut            # the full run (the cpu profile's training budget)
     python benchmarks/user_tools.py --quick --out /tmp/ut    # --quick dataset and training: a smoke run
@@ -163,9 +163,10 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
     def rms_mm(parts: list[np.ndarray]) -> float:
         return float(1e3 * np.sqrt(np.mean(np.concatenate(parts))))
 
-    tip_err_mm = 1e3 * float(np.mean(tip_err)) if tip_err else float("nan")
-    tip_ref_mm = 1e3 * float(np.mean(tip_ref)) if tip_ref else float("nan")
-    return {
+    nan = float("nan")
+    tip_err_mm = 1e3 * float(np.mean(tip_err)) if tip_err else nan
+    tip_ref_mm = 1e3 * float(np.mean(tip_ref)) if tip_ref else nan
+    out = {
         "frames": frames,
         "frames_flagged": int(report["frames_flagged"]),
         "frames_flagged_after_rest": flagged_after,
@@ -175,13 +176,21 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
         "undeformed_true_rms_mm": rms_mm(sq_true_nom),
         "tip_err_mm": tip_err_mm,
         "tip_true_mm": tip_ref_mm,
-        "tip_err_pct": 100.0 * tip_err_mm / tip_ref_mm if tip_ref else float("nan"),
-        "bend_at_rest_mm": 1e3 * float(np.mean(bend_rest)) if bend_rest else float("nan"),
+        "tip_err_pct": 100.0 * tip_err_mm / tip_ref_mm if tip_ref else nan,
+        "bend_at_rest_mm": 1e3 * float(np.mean(bend_rest)) if bend_rest else nan,
         "realtime_factor": float(report["realtime_factor"]),
         "realtime_factor_after_start": float(report["realtime_factor_after_start"]),
         "tare": str(report.get("tare", "")),
         "report_accuracy": report.get("accuracy"),
     }
+    # the same figures from replay's own accuracy block (where it has them): they must agree with the annotated
+    # log's (the same frames and definitions; open3d's distances in float32)
+    acc = report.get("accuracy") or {}
+    pairs = {"surface_rms_mm": "surface_err_m_rms", "undeformed_model_rms_mm": "nominal_surface_err_m_rms",
+             "tip_err_mm": "tip_deflection_err_m_loaded", "tip_true_mm": "tip_deflection_m_loaded",
+             "bend_at_rest_mm": "bend_at_rest_m_mean"}
+    out["report_minus_annotated_mm"] = {k: 1e3 * float(acc[v]) - float(out[k]) for k, v in pairs.items() if v in acc}
+    return out
 
 
 def run_tool(name: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -256,6 +265,10 @@ def _table(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         flags = ", ".join(f"{k}: {v}" for k, v in sorted(r["flags"].items())) or "none"
         lines.append(f"{r['tool']}: flags by reason: {flags}; tare: {r['tare']}")
+        diff = r.get("report_minus_annotated_mm") or {}
+        if diff:
+            lines.append(f"{r['tool']}: replay's accuracy block minus the annotated log's figures (mm): "
+                         + ", ".join(f"{k} {v:+.3f}" for k, v in diff.items()))
     return "\n".join(lines)
 
 
