@@ -380,7 +380,8 @@ class SessionConfig:
     (not used with ``mesh_file``: the spec names the tool)."""
     mesh_file: str | None = None
     """A user's tool: its surface mesh (STL/OBJ/PLY, metres, the tool frame = the mesh frame; with ``spec_file``),
-    tet-meshed at ``mesh_size_m`` (the spec's ``[mesh]`` size is for the dataset)."""
+    tet-meshed at ``mesh_size_m`` (the spec's ``[mesh]`` size is for the dataset) and solved with linear FEM as the
+    built-in tools are (a spec's nonlinear ``[solver]`` is not used here)."""
     spec_file: str | None = None
     """A user's tool: its TOML spec (material, ``[fixture]`` box = where the gripper holds it, ``[[load]]`` cases;
     the format of ``virdo-est dataset make --mesh --spec``, :mod:`virdo_est.dataset.spec`)."""
