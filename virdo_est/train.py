@@ -1018,11 +1018,12 @@ def train_dataset(
 
     epochs: overrides both stages' maximum epochs (``--epochs``); quick: the ~1-minute schedule;
     minutes: the total wall-time budget of both stages (``--minutes``), split between them in the profile's
-    proportion; head: the deformation head (``--head``: ``paper`` or ``linear``; None: the profile's);
+    proportion; head: the deformation head (``--head``: ``linear`` or ``paper``; None: ``linear``, or the
+    given config's);
     unloaded: unloaded scenes per object (``--unloaded``; None: the config's); seed: the training seed.
     """
     if config is None:
-        config = TrainConfig.for_profile(profile, quick=quick, head=head)
+        config = TrainConfig.for_profile(profile, quick=quick, head=head or "linear")
     elif head is not None:
         config = dataclasses.replace(config, model=dataclasses.replace(config.model, deform_head=head))
     if unloaded is not None:

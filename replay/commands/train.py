@@ -23,9 +23,9 @@ import click
 @click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
 @click.option("--minutes", type=float, default=None,
               help="Total wall-time budget of both stages (default: the profile's, 55 min for cpu).")
-@click.option("--head", type=click.Choice(["paper", "linear"]), default=None,
-              help="Deformation head: paper (the paper's) or linear (D = J(x; c)·u: zero at zero load, linear "
-                   "in the load). Default: the profile's (paper).")
+@click.option("--head", type=click.Choice(["paper", "linear"]), default="linear", show_default=True,
+              help="Deformation head: linear (D = J(x; c)·u: zero at zero load, linear in the load; held-out tip "
+                   "error 9 % against 22 % for the paper's on the built-in dataset) or paper (the paper's).")
 @click.option("--unloaded", type=int, default=None,
               help="Unloaded scenes (u = 0, nominal shape) added per object to stage 2 (default 0).")
 @click.option("--seed", type=int, default=None, help="Training seed (default: the profile's, 300).")
@@ -33,7 +33,7 @@ import click
 @click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, head: str | None,
+def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, head: str,
             unloaded: int | None, seed: int | None, resume: bool, quick: bool, as_json: bool,
             no_progress: bool) -> None:
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
