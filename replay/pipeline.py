@@ -11,8 +11,8 @@ beyond the aligner's window).
 Frames (docs/interfaces.md): the object frame is the model's object frame in metres (the built-in tool's
 mesh frame, or the user's mesh frame), named ``object_frame`` in TF; the camera cloud is moved into it with TF
 at each frame's stamp. The F/T reading is compensated (calibration file ``[ft]``, or ``tare="auto"``: the mean
-over the first static stretch) into the contact wrench in the sensor frame, and the model's force input is the
-fixture reaction ``u = -R_object_sensor @ f_contact``.
+over the first rest stretch, :mod:`calibration.rest`) into the contact wrench in the sensor frame, and the model's
+force input is the fixture reaction ``u = -R_object_sensor @ f_contact``.
 """
 
 from __future__ import annotations
@@ -35,10 +35,8 @@ from calibration import (
     CropBox,
     CropSection,
     FTCalibration,
-    StaticSegmentConfig,
-    find_static_segments,
-    tare,
 )
+from calibration.rest import RestConfig, RestStretch, find_rest, tare_at_rest
 from calibration.session import OBJECT_FRAME, PreprocessConfig, SessionPreprocessor, reaction_force_in_object
 from replay.align import Prefetch, first_frames
 from replay.errors import ReplayError
@@ -68,7 +66,7 @@ class ReplayOptions:
     """TF frame of the model's object coordinates; None: from the calibration file's ``[object]``, else
     ``tool``."""
     tare: TareMode = "auto"
-    """With no ``[ft]`` calibration: ``auto`` subtracts the mean wrench of the first unloaded static stretch;
+    """With no ``[ft]`` calibration: ``auto`` subtracts the mean wrench of the first unloaded rest stretch;
     ``off`` uses the raw reading (only right for a pre-compensated wrench topic)."""
     smooth: SmoothMode = "none"
     """``rts``: an offline Rauch–Tung–Striebel pass over the latent codes, shapes recomputed from them."""
@@ -141,24 +139,36 @@ class StageTimes:
     write: float = 0.0
 
 
-TARE_SEGMENTS = (
-    StaticSegmentConfig(),
-    # short sessions: a 40 ms window still averages 20+ samples of a 500 Hz-1 kHz sensor
-    StaticSegmentConfig(window_ns=40_000_000, min_duration_ns=60_000_000),
+TARE_REST = (
+    RestConfig(),
+    # short sessions: 60 ms still averages 30+ samples of a 500 Hz-1 kHz sensor
+    RestConfig(min_duration_ns=60_000_000, block_ns=20_000_000),
 )
-"""Static-stretch detectors tried in turn by ``--tare auto`` (the default first, then a short-session one)."""
+"""Rest detectors tried in turn by ``--tare auto`` (:mod:`calibration.rest`: no trend and no level change
+against the stream's own noise; the default first, then, for a wrench stream shorter than
+:data:`TARE_SHORT_NS`, a short-session one)."""
+TARE_SHORT_NS = 2_000_000_000
+"""Wrench streams shorter than this may rest for only 60 ms (a test session of 20 frames); longer ones need the
+default 0.5 s (60 ms of a vigorously shaken tool can look as still as rest)."""
 
 
-def _tare(stamps: NDArray[np.int64], forces: F64, torques: F64, *, frame: str) -> FTCalibration:
-    """The bias of the first static stretch, with the detectors of :data:`TARE_SEGMENTS` tried in turn."""
+def _tare_rest(stamps: NDArray[np.int64], forces: F64, torques: F64, *,
+               frame: str) -> tuple[FTCalibration, RestStretch]:
+    """The bias of the first rest stretch and the stretch, with the detectors of :data:`TARE_REST` in turn."""
     last: CalibrationError | None = None
-    for cfg in TARE_SEGMENTS:
+    short = len(stamps) > 0 and int(stamps[-1]) - int(stamps[0]) < TARE_SHORT_NS
+    for cfg in TARE_REST if short else TARE_REST[:1]:
         try:
-            return tare(stamps, forces, torques, frame=frame, config=cfg)
+            return tare_at_rest(stamps, forces, torques, frame=frame, config=cfg)
         except CalibrationError as exc:
             last = exc
     assert last is not None
     raise last
+
+
+def _tare(stamps: NDArray[np.int64], forces: F64, torques: F64, *, frame: str) -> FTCalibration:
+    """The bias of the first rest stretch (:func:`_tare_rest` without the stretch)."""
+    return _tare_rest(stamps, forces, torques, frame=frame)[0]
 
 
 @dataclass(frozen=True)
@@ -211,6 +221,10 @@ class ReplayReport:
     """What the default crop excluded (the gripper's fixture region), or why nothing."""
     model_notes: list[str] = field(default_factory=list)
     """Problems of the model file itself (``virdo_est.evaluate.model_notes``)."""
+    tare_rest: dict[str, Any] | None = None
+    """``--tare auto``: the rest stretch the bias came from (seconds from the wrench stream's first sample) and
+    how still it was (noise, trend and its t per axis, what ended it: :meth:`calibration.rest.RestStretch.to_dict`),
+    with the bias; None otherwise."""
 
     @property
     def realtime_factor_after_start(self) -> float:
@@ -298,19 +312,28 @@ static stretch (reading a wrench topic decompresses the log's chunks, depth imag
 
 
 def auto_tare(source: Any, topic: str) -> FTCalibration:
-    """The bias of the first static stretch of ``topic`` within the log's first 30 s (``--tare auto``).
+    """The bias of the first rest stretch of ``topic`` within the log's first 30 s (``--tare auto``)."""
+    return auto_tare_rest(source, topic)[0]
 
-    The same answer as reading all 30 s, sooner: a static stretch that the default detector finds, and that
-    ends more than a window before the end of a shorter read, is found the same way in the longer one (the
-    detector is local) and comes first there too; otherwise the read grows."""
-    first = TARE_SEGMENTS[0]
+
+def auto_tare_rest(source: Any, topic: str) -> tuple[FTCalibration, RestStretch, int]:
+    """:func:`auto_tare` with the rest stretch it used and the stamp (ns) of the stream's first sample.
+
+    The same answer as reading all 30 s, sooner: a rest stretch that the default detector ends on a change (a
+    trend, a level or noise change) more than a block before the end of a shorter read is found the same way in
+    the longer one (every decision of the detector depends only on the samples up to the block it tests);
+    otherwise the read grows."""
+    first = TARE_REST[0]
     short, full = TARE_READ_NS
     stamps, forces, torques, frame = _wrench_samples(source, topic, short)
-    segs = find_static_segments(stamps, forces, torques, config=first)
-    if segs and segs[0].stop_ns + first.window_ns + 100_000_000 < int(stamps[-1]):
-        return tare(stamps, forces, torques, frame=frame, config=first)
+    rest = find_rest(stamps, forces, torques, config=first)
+    if rest is not None and rest.ended_by == "change" and rest.stop_ns + 2 * first.block_ns < int(stamps[-1]):
+        cal = FTCalibration(bias_force_N=rest.mean_force_N, bias_torque_Nm=rest.mean_torque_Nm, frame=frame,
+                            n_segments=1)
+        return cal, rest, int(stamps[0])
     stamps, forces, torques, frame = _wrench_samples(source, topic, full)
-    return _tare(stamps, forces, torques, frame=frame)
+    cal, rest = _tare_rest(stamps, forces, torques, frame=frame)
+    return cal, rest, int(stamps[0])
 
 
 def _wrench_samples(source: Any, topic: str, limit_ns: int) -> tuple[NDArray[np.int64], F64, F64, str]:
@@ -455,8 +478,54 @@ def _world_poses(pre: SessionPreprocessor, frame: Frame) -> tuple[F64 | None, F6
 # ---------------------------------------------------------------------------------------------------------
 # accuracy against a ground-truth sidecar
 # ---------------------------------------------------------------------------------------------------------
+def match_truth_frames(
+    results: list[FrameResult], log_times: NDArray[np.int64], stamps: NDArray[np.int64] | None, keep: NDArray[np.bool_]
+) -> dict[int, tuple[int, str]]:
+    """Which truth frame each result is: ``{result index: (truth index, "stamp" | "log_time")}``.
+
+    Frames are identified by their header stamps, as everywhere in ROS (a log re-recorded through another rig keeps
+    them; receive times move by milliseconds): a result is the truth frame whose ``frame_stamp_ns`` is nearest its
+    ``stamp_ns``, within half a frame period (the median spacing of the truth's frames). Stamp-less data (a stamp of
+    0, or a sidecar without ``frame_stamp_ns``) is matched the same way by log time. Truth frames not written to the
+    log (``keep`` False) match nothing; each truth frame matches one result at most (the nearest)."""
+    idx = np.flatnonzero(keep)
+    if idx.size == 0:
+        return {}
+    candidates: list[tuple[int, int, int, str]] = []  # (distance, result, truth, by)
+    for by, clock in (("stamp", stamps), ("log_time", log_times)):
+        if clock is None:
+            continue
+        t = clock[idx]
+        order = np.argsort(t, kind="stable")
+        t_sorted, i_sorted = t[order], idx[order]
+        gaps = np.diff(t_sorted)
+        gaps = gaps[gaps > 0]
+        half = int(np.median(gaps)) // 2 if gaps.size else np.iinfo(np.int64).max
+        for k, r in enumerate(results):
+            own = int(r.stamp_ns) if by == "stamp" else int(r.log_time_ns)
+            if by == "stamp" and own == 0:
+                continue
+            if by == "log_time" and stamps is not None and int(r.stamp_ns) != 0:
+                continue  # stamped: matched by stamp or not at all
+            j = int(np.searchsorted(t_sorted, own))
+            near = [c for c in (j - 1, j) if 0 <= c < len(t_sorted)]
+            c = min(near, key=lambda c: abs(int(t_sorted[c]) - own))
+            dist = abs(int(t_sorted[c]) - own)
+            if dist <= half:
+                candidates.append((dist, k, int(i_sorted[c]), by))
+    out: dict[int, tuple[int, str]] = {}
+    taken: set[int] = set()
+    for _dist, k, i, by in sorted(candidates):
+        if k not in out and i not in taken:
+            out[k] = (i, by)
+            taken.add(i)
+    return out
+
+
 def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scale_m: float) -> dict[str, float]:
-    """Accuracy of the estimates against the simulator's sidecar (matched by the frames' log times).
+    """Accuracy of the estimates against the simulator's sidecar, frames matched as :func:`match_truth_frames`
+    says (by header stamp, log time for stamp-less frames; ``frames_matched_by_stamp`` and
+    ``frames_matched_by_log_time`` count which was used).
 
     ``cd_mean``: mean over frames of the bidirectional mean-squared Chamfer distance between area-uniform
     samples of the estimated deformed mesh and the true deformed surface (the sidecar's dense
@@ -479,6 +548,7 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         if missing:
             raise ReplayError(f"{truth_path}: not a session truth file (missing {', '.join(missing)})")
         log_times = np.asarray(z["frame_log_time_ns"], dtype=np.int64)
+        stamps = np.asarray(z["frame_stamp_ns"], dtype=np.int64) if "frame_stamp_ns" in z.files else None
         written = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
         # dense, area-uniform samples of the true surface when the sidecar has them (no mesh-resolution floor)
         true_v = z["surface_points_m"] if "surface_points_m" in z.files else z["vertices_m"]
@@ -488,7 +558,8 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         loaded = np.asarray(z["frame_loaded"], dtype=bool) if "frame_loaded" in z.files else None
         true_faces = np.asarray(z["faces"], dtype=np.int64) if "faces" in z.files else None
         true_mesh_v = z["vertices_m"]
-    by_time = {int(t): i for i, t in enumerate(log_times) if written is None or written[i]}
+    keep = np.ones(len(log_times), dtype=bool) if written is None else written
+    matches = match_truth_frames(results, log_times, stamps, keep)
     cds: list[float] = []
     derr: list[float] = []
     terr: list[float] = []
@@ -499,9 +570,9 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
     is_loaded: list[bool] = []
     tip_est: list[float] = []
     n_flagged = 0
-    for r in results:
+    for k, r in enumerate(results):
         est = r.estimate
-        i = by_time.get(int(r.log_time_ns))
+        i = matches.get(k, (None, ""))[0]
         if i is None or est is None:
             continue
         n_flagged += int(bool(getattr(est, "flagged", False)))
@@ -531,9 +602,15 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
         is_loaded.append(True if loaded is None else bool(loaded[i]))
         tip_est.append(float(np.linalg.norm(np.asarray(est.tip_deflection_m, dtype=np.float64))))
     if not cds:
-        raise ReplayError(f"{truth_path}: no estimated frame matches a frame of the truth file (by log time)")
+        raise ReplayError(
+            f"{truth_path}: no estimated frame matches a frame of the truth file (by header stamp, or log time for "
+            "stamp-less frames, within half a frame period)"
+        )
+    by = [matches[k][1] for k, r in enumerate(results) if k in matches and r.estimate is not None]
     return {
         "frames_compared": float(len(cds)),
+        "frames_matched_by_stamp": float(by.count("stamp")),
+        "frames_matched_by_log_time": float(by.count("log_time")),
         "frames_compared_flagged": float(n_flagged),
         "cd_mean": float(np.mean(cds)),
         "cd_median": float(np.median(cds)),
@@ -575,10 +652,10 @@ def _distances_to_mesh(V: F64, F: NDArray[np.int64], *points: F64) -> list[F64]:
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(V, np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(F, np.uint32)))
-    return [scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(p, np.float32))).numpy().astype(np.float64)
-            for p in points]
+    scene.add_triangles(o3d.core.Tensor.from_numpy(np.ascontiguousarray(V, np.float32)),
+                        o3d.core.Tensor.from_numpy(np.ascontiguousarray(F, np.uint32)))
+    return [scene.compute_distance(o3d.core.Tensor.from_numpy(np.ascontiguousarray(p, np.float32))).numpy()
+            .astype(np.float64) for p in points]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -721,17 +798,20 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         selection = select_topics(source, opts.topics, require_wrench=False)
         ft = calib.ft if calib is not None else None
         tare_note = "calibration file [ft]" if ft is not None else "none (raw wrench)"
+        tare_rest: dict[str, Any] | None = None
         if ft is None and opts.tare == "auto" and selection.wrench is not None:
             try:
-                ft = auto_tare(source, selection.wrench)
+                ft, rest, rest_origin = auto_tare_rest(source, selection.wrench)
             except CalibrationError as exc:
                 raise ReplayError(
-                    f"{log}: --tare auto found no unloaded static stretch in {selection.wrench} ({exc}); "
+                    f"{log}: --tare auto found no unloaded rest stretch in {selection.wrench} ({exc}); "
                     "give an F/T calibration with --calib or use --tare off"
                 ) from exc
+            tare_rest = {**rest.to_dict(rest_origin), "bias_force_N": ft.bias_force_N.tolist(),
+                         "bias_torque_Nm": ft.bias_torque_Nm.tolist()}
             tare_note = (
-                f"auto: mean of {selection.wrench} over its first static stretch "
-                f"(bias {np.round(ft.bias_force_N, 3).tolist()} N)"
+                f"auto: mean of {selection.wrench} at rest over {rest.describe(rest_origin)} of the stream; "
+                f"bias {np.round(ft.bias_force_N, 3).tolist()} N"
             )
         elif ft is None:
             ft = FTCalibration(bias_force_N=np.zeros(3), bias_torque_Nm=np.zeros(3))
@@ -888,6 +968,7 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         outputs=outputs,
         options=_options_dict(opts),
         evaluation_s=evaluation_s,
+        tare_rest=tare_rest,
     )
     if opts.json_report is not None:
         atomic_write(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")
