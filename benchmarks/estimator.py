@@ -98,7 +98,6 @@ def main(argv: list[str] | None = None) -> int:
         latent_prior_from_dataset,
     )
     from virdo_est.filter import FilterConfig
-    from virdo_est.infer import LMConfig
     from virdo_est.metrics import chamfer_distance
     from virdo_est.model import load_model
     from virdo_est.sequences import ViewConfig, dataset_sequence
@@ -116,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         base = replace(base, filter=FilterConfig(process_noise=args.process_noise))
 
     def variants_for(name: str) -> dict[str, EstimatorConfig]:
-        lm = LMConfig()
+        lm = SolverConfig().lm  # the estimator's (Cauchy loss), not LMConfig's own defaults
         lm = replace(lm, step_tolerance=lm.step_tolerance if args.step_tol is None else args.step_tol,
                      cost_tolerance=lm.cost_tolerance if args.cost_tol is None else args.cost_tol,
                      max_iterations=lm.max_iterations if args.max_iter is None else args.max_iter)

@@ -67,6 +67,7 @@ __all__ = [
     "EstimatorConfig",
     "EstimatorFrame",
     "ForceConfig",
+    "GuardConfig",
     "PointsConfig",
     "ShapeConfig",
     "ShapeEstimate",
@@ -129,8 +130,13 @@ class SolverConfig:
 
     method: Literal["lm", "gauss_newton", "adam"] = "lm"
     """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
-    lm: LMConfig = field(default_factory=LMConfig)
-    """Settings of the LM / Gauss–Newton solvers."""
+    lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy"))
+    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence
+    falls off for far points (fingers, table, clutter) where Huber's stays constant. On held-out sequences of
+    the built-in tools with 30 % such points (``benchmarks/estimator_guards.py --outliers 0.3``) Huber needed the
+    full 10 iterations a frame and reached CD ×10³ 0.34 / 0.45 / 0.18 (spatula, slotted turner, pole), Cauchy 1
+    iteration and 0.31 / 0.41 / 0.15, the clean clouds' own figures (0.31 / 0.41 / 0.16); on clean clouds of
+    the six tools the mean CD was 0.264 against Huber's 0.267."""
     adam: AdamConfig = field(default_factory=AdamConfig)
     """Settings of the Adam baseline."""
     warm_start: Literal["filter", "previous", "cold"] = "filter"
@@ -158,6 +164,10 @@ class SolverConfig:
     but on the benchmark's partial-view sequences it let the filtered estimate drift on two tools (CD ×10³
     0.29 → 2.6 on the spatula), so the default keeps the full count."""
 
+    noise_m: float | None = None
+    """The residual noise scale σ of the LM solve (its robust loss's unit) in metres, converted with the object's
+    ``scale_m``; None: ``lm.noise_sigma`` (normalised units) as it is."""
+
     reanchor_every: int | None = 10
     """Every this many warm-started frames, solve the frame cold as well (from the prior mean) and keep the
     result of lower cost: a warm start can hold the estimate in a worse local minimum after the load changes
@@ -173,6 +183,8 @@ class SolverConfig:
             raise ConfigError(
                 f"solver config: reanchor_residual_ratio must be > 1 or None, got {self.reanchor_residual_ratio}"
             )
+        if self.noise_m is not None and not (math.isfinite(self.noise_m) and self.noise_m > 0):
+            raise ConfigError(f"solver config: noise_m must be > 0 metres or None, got {self.noise_m}")
         if self.warm_max_iterations is not None and self.warm_max_iterations < 1:
             raise ConfigError(f"solver config: warm_max_iterations must be >= 1, got {self.warm_max_iterations}")
         if self.method not in ("lm", "gauss_newton", "adam"):
@@ -231,18 +243,84 @@ class ShapeConfig:
     tol: float = 2e-4
     """Tolerance of the inverse deformation (normalised units: 20–40 µm on the built-in tools, far below the
     depth noise and the estimates' own error; 5e-5 took 1.25× the Newton steps, 1e-5 2.2×)."""
-    max_iter: int = 30
-    """Newton iterations of ``deformed_positions``."""
+    max_iter: int = 15
+    """Chord-Newton iterations of a frame's inverse deformation (float32, the Jacobian reused while it
+    contracts). Started from the previous frame's vertices it needs 1–3 on the built-in tools' sequences (at most
+    7 in 540 frames of ``benchmarks/estimator_guards.py``)."""
+    fallback_max_iter: int = 2
+    """Newton iterations of the model's damped float64 ``deformed_positions`` where the chord iterations did not
+    converge (each costs about ten chord iterations: up to nine step-halving evaluations). Where that does not
+    converge either, the frame's shape is the previous frame's (or the nominal one) with status
+    ``shape_not_converged``: no code makes a frame's mesh cost more than these caps. Measured on the shipped
+    model from a cold start at codes 20 / 30 / 100 σ from the training mean: 15 + 2 converged on 15 / 11 / 0 of 18
+    codes within 150 ms; the former 30 + 30 on 18 / 17 / 1 but took up to 2 s at 100 σ (``shape_from_latent``)."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
 
     def __post_init__(self) -> None:
+        if self.fallback_max_iter < 0:
+            raise ConfigError(f"shape config: fallback_max_iter must be >= 0, got {self.fallback_max_iter}")
         if not self.tol > 0 or self.max_iter < 1 or self.marching_cubes_resolution < 8:
             raise ConfigError(f"shape config: tol > 0, max_iter >= 1, marching_cubes_resolution >= 8: {self}")
         if not self.max_edge_m > 0:
             raise ConfigError(f"shape config: max_edge_m must be > 0, got {self.max_edge_m}")
         if self.max_vertices is not None and self.max_vertices < 4:
             raise ConfigError(f"shape config: max_vertices must be >= 4 or None, got {self.max_vertices}")
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """What keeps a frame's estimate inside the model's range: the robust solve's trust region, and the checks
+    that flag a frame (not fused into the filter; the shape falls back to the filter's prediction) whose code
+    left the training envelope, whose cloud the model does not explain, or whose force the model never saw.
+
+    The envelope is the object's training codes (``ObjectInfo.code_mean`` / ``code_std``); the force range is
+    its training reactions (``reaction_lo_N`` / ``reaction_hi_N`` / ``reaction_max_N``). A model file without
+    them gets no such check.
+    """
+
+    trust_radius: float | None = 30.0
+    """Bound every solver iterate to this many prior standard deviations (Mahalanobis) around the prior mean
+    (``LMConfig.trust_radius``): no cloud can drag the code hundreds of σ away. None: unbounded."""
+    envelope_sigma: float | None = 25.0
+    """Flag a frame (``out_of_envelope``) whose solved code is farther than this from the training codes'
+    mean, in their standard deviations (Mahalanobis, each std floored as below). None: no check."""
+    envelope_std_floor: float = 0.02
+    """Floor on each training-code std of that distance (latent units; as ``SolverConfig.prior_floor``)…"""
+    envelope_std_rel_floor: float = 0.25
+    """… and on this fraction of their mean std (a feature that barely varied in training is not a 1e-6
+    wide envelope)."""
+    min_inlier_fraction: float | None = 0.4
+    """Flag a frame (``poor_fit``) where fewer of the solve's points than this fit the surface within the
+    robust loss's threshold (``LMConfig.robust_scale`` σ): a cloud the model does not explain (another
+    object, a wrong crop). None: no check."""
+    force_check: bool = True
+    """Flag a frame (``force_out_of_range``) whose force is outside the training range; it is not solved and
+    its shape is the filter's prediction under the last in-range force (the nominal shape before any)."""
+    force_range_factor: float | None = None
+    """How far beyond the training reactions a force may go, as a multiple of that range: the per-axis range
+    [lo, hi] is widened on each side by ``(factor − 1 + force_margin) × reaction_max_N + force_margin_N`` and
+    |u| may reach ``reaction_max_N`` plus the same. None: 1 for the paper's deformation head (D is a ReLU
+    network of u: it does not extrapolate) and 3 for a head linear in u (``model.config.deform_head ==
+    "linear"``)."""
+    force_margin: float = 0.1
+    """See ``force_range_factor`` (fraction of ``reaction_max_N``)."""
+    force_margin_N: float = 0.15  # noqa: N815 (unit suffix)
+    """See ``force_range_factor`` (newtons: 3× the F/T noise of a typical sensor, 0.05 N)."""
+
+    def __post_init__(self) -> None:
+        for name in ("trust_radius", "envelope_sigma", "force_range_factor"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int | float) and v > 0):
+                raise ConfigError(f"guard config: {name} must be > 0 or None, got {v!r}")
+        if self.force_range_factor is not None and self.force_range_factor < 1:
+            raise ConfigError(f"guard config: force_range_factor must be >= 1, got {self.force_range_factor}")
+        if self.min_inlier_fraction is not None and not 0 < self.min_inlier_fraction <= 1:
+            raise ConfigError(f"guard config: min_inlier_fraction must be in (0, 1], got {self.min_inlier_fraction}")
+        if not (self.envelope_std_floor > 0 and self.envelope_std_rel_floor >= 0):
+            raise ConfigError(f"guard config: envelope_std_floor > 0 and envelope_std_rel_floor >= 0: {self}")
+        if not (self.force_margin >= 0 and self.force_margin_N >= 0):
+            raise ConfigError(f"guard config: force_margin and force_margin_N must be >= 0: {self}")
 
 
 @dataclass(frozen=True)
@@ -254,6 +332,7 @@ class EstimatorConfig:
     filter: FilterConfig = field(default_factory=FilterConfig)
     force: ForceConfig = field(default_factory=ForceConfig)
     shape: ShapeConfig = field(default_factory=ShapeConfig)
+    guard: GuardConfig = field(default_factory=GuardConfig)
     keep_shapes: bool = True
     """Whether the history (``estimates``, the smoother's input) keeps each frame's vertex and deflection arrays
     (2 × V × 3 float64: 66 kB a frame for the spatula's 1373 vertices). False keeps every other field of each
@@ -297,7 +376,17 @@ class EstimateStatus(enum.Enum):
     NO_ESTIMATE = "no_estimate"
     """No estimate exists yet (the first frames failed): the shape is the nominal one."""
     SHAPE_NOT_CONVERGED = "shape_not_converged"
-    """The latent is fine but ``deformed_positions`` did not converge on every vertex."""
+    """The latent is fine but the inverse deformation did not converge on every vertex within its iteration
+    caps: the shape is the previous frame's (or the nominal one)."""
+    OUT_OF_ENVELOPE = "out_of_envelope"
+    """The solved code is outside the training codes' envelope (``GuardConfig.envelope_sigma``): not fused,
+    the shape is the filter's prediction."""
+    POOR_FIT = "poor_fit"
+    """Too few of the frame's points fit the model's surface (``GuardConfig.min_inlier_fraction``): not
+    fused, the shape is the filter's prediction."""
+    FORCE_OUT_OF_RANGE = "force_out_of_range"
+    """The force is outside the training reactions (``GuardConfig.force_range_factor``): not solved, the shape
+    is the filter's prediction under the last in-range force."""
 
 
 @dataclass(frozen=True)
@@ -342,6 +431,14 @@ class ShapeEstimate:
     smoothed: bool = False
     """True for the estimates :meth:`Estimator.smooth` returns."""
     shape_converged: bool = True
+    shape_iterations: int = 0
+    """Newton iterations of the inverse deformation for this frame's mesh (the chord iterations plus those of
+    the float64 fall-back): with ``iterations``, the frame's work, bounded by the config's caps."""
+    envelope_distance: float = float("nan")
+    """Distance of the solve's code from the training codes' mean in their (floored) stds; NaN without a solve
+    or without training-code statistics."""
+    inlier_fraction: float = float("nan")
+    """Fraction of the solve's points within the robust loss's threshold at its code; NaN without a solve."""
 
 
 @dataclass(frozen=True)
@@ -429,15 +526,32 @@ class Estimator:
                 f"solver.prior_mean/prior_std must have 1 or {self.k} values, got {s.prior_mean}, {s.prior_std}"
             ) from None
         self._prior_c = LatentPrior.isotropic(mean.copy(), std.copy())
+        g = self.config.guard
+        lm = s.lm
+        if s.noise_m is not None:  # the depth noise in metres → normalised SDF units of this object
+            lm = replace(lm, noise_sigma=s.noise_m / self.info.scale_m)
+        if g.trust_radius is not None and lm.trust_radius is None:
+            lm = replace(lm, trust_radius=g.trust_radius)
+        self.lm_config = lm
+        """The LM settings the solves use (``SolverConfig.lm`` with ``noise_m`` and the guard's trust radius)."""
+        self._envelope: tuple[np.ndarray, np.ndarray] | None = None
+        if code_mean is not None and code_std is not None:
+            floor = max(g.envelope_std_floor, g.envelope_std_rel_floor * float(np.mean(code_std)))
+            self._envelope = (np.asarray(code_mean, np.float64), np.maximum(np.asarray(code_std, np.float64), floor))
+        factor = g.force_range_factor
+        if factor is None:
+            factor = 3.0 if getattr(model.config, "deform_head", "paper") == "linear" else 1.0
+        self.force_range_factor = float(factor)
+        """The force-range factor in use (``GuardConfig.force_range_factor``, or the model's default)."""
         if s.method == "adam":
             self._solver: AdamSolver | LevenbergMarquardtSolver = AdamSolver(s.adam)
         elif s.method == "gauss_newton":
-            self._solver = GaussNewtonSolver(s.lm)
+            self._solver = GaussNewtonSolver(lm)
         else:
-            self._solver = LevenbergMarquardtSolver(s.lm)
+            self._solver = LevenbergMarquardtSolver(lm)
         self._warm_solver: AdamSolver | LevenbergMarquardtSolver = self._solver
         if s.method != "adam" and s.warm_max_iterations is not None:
-            warm_lm = replace(s.lm, max_iterations=min(s.warm_max_iterations, s.lm.max_iterations))
+            warm_lm = replace(lm, max_iterations=min(s.warm_max_iterations, lm.max_iterations))
             self._warm_solver = (GaussNewtonSolver if s.method == "gauss_newton" else LevenbergMarquardtSolver)(warm_lm)
         self.reset()
 
@@ -453,6 +567,10 @@ class Estimator:
         self._last_force: np.ndarray | None = None
         self._last_vertices: np.ndarray | None = None
         self._last_jinv: Tensor | None = None
+        self._last_good_vertices: np.ndarray | None = None  # the last converged shape (the fall-back)
+        self._last_good_force: np.ndarray | None = None  # the force of the last fused frame (in range)
+        self.last_shape_iterations = 0
+        """Newton iterations of the last :meth:`shape_from_latent` call."""
 
     # --------------------------------------------------------------------------------------- helpers
     def _prepare_points(self, points_m: Any, index: int) -> np.ndarray:
@@ -553,6 +671,64 @@ class Estimator:
                            elapsed_s=cold.elapsed_s + res.elapsed_s, message="re-anchored from the prior mean")
         return replace(res, iterations=res.iterations + cold.iterations, elapsed_s=res.elapsed_s + cold.elapsed_s)
 
+    def envelope_distance(self, c: np.ndarray) -> float:
+        """Distance of a code c (k,) from the training codes' mean in their stds (each floored as
+        ``GuardConfig.envelope_std_floor`` / ``envelope_std_rel_floor``); NaN for a model file without them."""
+        if self._envelope is None:
+            return float("nan")
+        mean, std = self._envelope
+        return float(np.linalg.norm((np.asarray(c, np.float64).reshape(-1)[: self.k] - mean) / std))
+
+    def force_range_issue(self, force_N: np.ndarray | None) -> str:
+        """Why a force (3,) N is outside the object's training reactions (widened as ``GuardConfig`` says), or
+        "" when it is inside, unknown, or the check is off."""
+        g, info = self.config.guard, self.info
+        lo, hi = info.reaction_lo_N, info.reaction_hi_N
+        umax = info.reaction_max_N
+        if not g.force_check or force_N is None or (lo is None and umax is None):
+            return ""
+        if umax is None and lo is not None and hi is not None:
+            umax = float(np.linalg.norm(np.maximum(np.abs(lo), np.abs(hi))))
+        assert umax is not None
+        u = np.asarray(force_N, dtype=np.float64).reshape(3)
+        w = (self.force_range_factor - 1.0 + g.force_margin) * umax + g.force_margin_N
+        n = float(np.linalg.norm(u))
+        what = "" if self.force_range_factor == 1 else f" ({self.force_range_factor:g}× range)"
+        if n > umax + w:
+            return f"|u| {n:.3g} N above the training reactions' largest {umax:.3g} N{what}"
+        umin = getattr(info, "reaction_min_N", None)  # a model file that records the smallest |u| too
+        if umin is not None and n < float(umin) - w:
+            return f"|u| {n:.3g} N below the training reactions' smallest {float(umin):.3g} N{what}"
+        if lo is not None and hi is not None:
+            for j, axis in enumerate("xyz"):
+                if not lo[j] - w <= u[j] <= hi[j] + w:
+                    return (f"u_{axis} {u[j]:+.3g} N outside the training reactions' "
+                            f"[{lo[j]:+.3g}, {hi[j]:+.3g}] N{what}")
+        return ""
+
+    def _fit_guard(
+        self, prob: VirdoLatentProblem, res: SolveResult
+    ) -> tuple[tuple[EstimateStatus, str] | None, float, float]:
+        """The envelope and fit checks of a successful solve: ((status, reason) when the frame must not be fused,
+        else None; the code's envelope distance; the fraction of points within the robust threshold)."""
+        g = self.config.guard
+        dist = self.envelope_distance(res.c)
+        inliers = float("nan")
+        lin = prob.last_linearization
+        if lin is not None and prob.num_data:
+            v0, r, J = lin  # first order from the solve's last linearisation (its final step is small)
+            n = prob.num_data
+            rr = r[:n] + J[:n] @ (np.asarray(res.c, np.float64) - v0)
+            inliers = float(np.mean(np.abs(rr) <= self.lm_config.robust_scale * self.lm_config.noise_sigma))
+        if g.envelope_sigma is not None and dist > g.envelope_sigma:
+            bound = " (on the trust-region bound)" if "bound" in res.message else ""
+            return (EstimateStatus.OUT_OF_ENVELOPE,
+                    f"code {dist:.1f} std from the training codes (> {g.envelope_sigma:g}){bound}"), dist, inliers
+        if g.min_inlier_fraction is not None and inliers < g.min_inlier_fraction:
+            return (EstimateStatus.POOR_FIT, f"{100 * inliers:.0f} % of the points fit the surface "
+                    f"(< {100 * g.min_inlier_fraction:.0f} %)"), dist, inliers
+        return None, dist, inliers
+
     def shape_from_latent(
         self, c: np.ndarray, force_N: np.ndarray, *, init: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -562,7 +738,8 @@ class Estimator:
         Solves x + D(x) = p for every nominal vertex p (the model's ``deformed_positions`` problem) by Newton's
         method in float32, started from ``init`` (V, 3) metres (the previous frame's vertices: one or two steps
         then suffice) or from p − D(p); falls back to the model's float64 ``deformed_positions`` (step halving)
-        where that does not converge.
+        where that does not converge (at most ``ShapeConfig.max_iter`` + ``fallback_max_iter`` iterations in all,
+        counted in ``last_shape_iterations``).
         """
         if len(self.nominal) == 0:
             empty = np.zeros((0, 3))
@@ -581,10 +758,12 @@ class Estimator:
             # chord Newton: reuse the previous frame's (I + ∂D/∂x)⁻¹ while it contracts well, refresh otherwise
             Jinv = self._last_jinv if init is not None else None
             fresh = False
+            work = 0  # Newton iterations, reported as ShapeEstimate.shape_iterations
             for _ in range(cfg.max_iter):
                 if rn <= cfg.tol:
                     converged = True
                     break
+                work += 1
                 if Jinv is None or Jinv.shape[1] != x.shape[1]:
                     Jinv, fresh = self._inverse_jacobian(x, theta_d), True
                 step = (Jinv @ r.unsqueeze(-1)).squeeze(-1)
@@ -600,9 +779,11 @@ class Estimator:
             self._last_jinv = Jinv
             if rn <= cfg.tol:
                 converged = True
-            if not converged:
-                x, report = self.model.deformed_positions(p, theta_d, tol=cfg.tol, max_iter=cfg.max_iter)
+            if not converged and cfg.fallback_max_iter > 0:
+                x, report = self.model.deformed_positions(p, theta_d, tol=cfg.tol, max_iter=cfg.fallback_max_iter)
                 converged = bool(report.converged)
+                work += report.iterations
+        self.last_shape_iterations = work
         verts_m = self.info.to_metres(x[0].numpy())
         return verts_m, verts_m - self.nominal_m, converged
 
@@ -629,18 +810,28 @@ class Estimator:
     ) -> ShapeEstimate:
         k = self.k
         u = force if force is not None else np.asarray(self.model.u_mean.detach().double().numpy())
+        shape_iterations = 0
         if c is None or not np.all(np.isfinite(c)):
             verts, defl, conv = self.nominal_m.copy(), np.zeros_like(self.nominal_m), True
             latent = np.full(k, np.nan)
             latent_cov = np.full((k, k), np.nan)
         else:
             verts, defl, conv = self.shape_from_latent(c, u, init=self._last_vertices)
+            shape_iterations = self.last_shape_iterations
+            if conv:
+                self._last_good_vertices = verts
+            else:  # within the caps: the previous converged shape, or the nominal one
+                prev = self._last_good_vertices
+                verts = prev.copy() if prev is not None else self.nominal_m.copy()
+                defl = verts - self.nominal_m
+                self._last_jinv = None
             self._last_vertices = verts
             latent = np.asarray(c, dtype=np.float64).copy()
             latent_cov = np.asarray(cov, dtype=np.float64).copy() if cov is not None else np.full((k, k), np.nan)
         if not conv and status is EstimateStatus.OK:
             status = EstimateStatus.SHAPE_NOT_CONVERGED
-            reason = "deformed_positions did not converge on every vertex"
+            reason = (f"the inverse deformation did not converge within {shape_iterations} Newton iterations: "
+                      f"{'the previous' if self._last_good_vertices is not None else 'the nominal'} shape")
         norms = np.linalg.norm(defl, axis=1) if len(defl) else np.zeros(1)
         tip = defl[self.tip_vertex] if len(defl) else np.zeros(3)
         return ShapeEstimate(
@@ -652,7 +843,7 @@ class Estimator:
             measurement_cov=None if res is None or not res.ok else res.covariance[:k, :k].copy(),
             solve_status=None if res is None else res.status, filter_status=fstatus, force_source=force_source,
             num_points=int(num_points), solve_time_s=float(solve_time_s), smoothed=smoothed,
-            shape_converged=conv,
+            shape_converged=conv, shape_iterations=int(shape_iterations),
         )
 
     # --------------------------------------------------------------------------------------- step
@@ -679,8 +870,13 @@ class Estimator:
         prob: VirdoLatentProblem | None = None
         solve_time = 0.0
         reason = ""
+        guard: tuple[EstimateStatus, str] | None = None  # a frame not to be fused: why
+        dist = inliers = float("nan")
+        force_issue = self.force_range_issue(force)
         if len(x) < self.config.points.min_points:
             reason = f"{len(x)} usable points (< {self.config.points.min_points})"
+        elif force_issue:  # D at a force it never saw is meaningless: no solve
+            guard = (EstimateStatus.FORCE_OUT_OF_RANGE, force_issue)
         else:
             init = self._init(t_ns)
             estimate_force = force is None
@@ -717,6 +913,9 @@ class Estimator:
                 reason = f"solver error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
             if res is not None and res.ok and estimate_force:
                 force = res.c[k:].copy()
+                force_issue = self.force_range_issue(force)
+                if force_issue:
+                    guard = (EstimateStatus.FORCE_OUT_OF_RANGE, f"estimated {force_issue}")
             if res is not None and not res.ok:
                 reason = f"solve {res.status.value}: {res.message}".rstrip(": ")
         if force is None and self._last_force is not None:  # the joint estimate failed: hold the last force
@@ -726,6 +925,15 @@ class Estimator:
         ok = res is not None and res.ok and bool(np.all(np.isfinite(res.covariance)))
         if res is not None and res.ok and not ok:
             reason = "solve gave no finite covariance"
+        if ok and res is not None and prob is not None and guard is None:
+            guard, dist, inliers = self._fit_guard(prob, res)
+        if guard is not None:  # not fused; the shape: the prediction, under the last in-range force
+            ok = False
+            if guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE:
+                if self._last_good_force is not None:
+                    force, source = self._last_good_force.copy(), "held"
+                else:
+                    force = None
         z = res.c[:k] if ok and res is not None else None
         R = res.covariance[:k, :k] if ok and res is not None else None
         fstatus: FilterStatus | None = None
@@ -748,12 +956,18 @@ class Estimator:
             status, reason = EstimateStatus.RESET, "filter re-initialised on this frame's solve"
         elif ok:
             status = EstimateStatus.OK
+        elif guard is not None:
+            status, reason = guard
         elif len(x) < self.config.points.min_points:
             status = EstimateStatus.NO_POINTS
         else:
             status = EstimateStatus.SOLVER_FAILED
+        if guard is not None and guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE and force is None:
+            c_used, cov_used = None, None  # no in-range force yet: the nominal shape
+            reason = f"{reason}; no in-range force yet: the nominal shape"
         if c_used is None:
-            status = EstimateStatus.NO_ESTIMATE if status is not EstimateStatus.OK else status
+            if status is not EstimateStatus.OK and guard is None:
+                status = EstimateStatus.NO_ESTIMATE
             reason = reason or "no estimate yet"
         if status is EstimateStatus.OK and source in ("held", "none"):
             reason = "no usable force: held the last one" if source == "held" else "no force yet: mean force"
@@ -772,6 +986,9 @@ class Estimator:
             residual=residual, iterations=res.iterations if res is not None else 0, res=res, fstatus=fstatus,
             num_points=len(x), solve_time_s=solve_time,
         )
+        est = replace(est, envelope_distance=dist, inlier_fraction=inliers)
+        if ok and force is not None:
+            self._last_good_force = np.asarray(force, dtype=np.float64).copy()
         if c_used is not None:
             self._last_c, self._last_cov = np.asarray(c_used).copy(), None if cov_used is None else cov_used.copy()
         kept = est if self.config.keep_shapes else without_shape(est)
@@ -823,7 +1040,8 @@ class Estimator:
             force = rec.force if rec.force is not None else est.force_N
             residual = self._residual(rec.points, c, force)
             status, reason = est.status, est.reason
-            if status in (EstimateStatus.NO_POINTS, EstimateStatus.SOLVER_FAILED, EstimateStatus.GATED):
+            if status in (EstimateStatus.NO_POINTS, EstimateStatus.SOLVER_FAILED, EstimateStatus.GATED,
+                          EstimateStatus.OUT_OF_ENVELOPE, EstimateStatus.POOR_FIT, EstimateStatus.FORCE_OUT_OF_RANGE):
                 reason = f"{reason} (smoothed from the neighbouring frames)"
             new = self._make(
                 t_ns=rec.t_ns, status=status if status is not EstimateStatus.SHAPE_NOT_CONVERGED else
@@ -832,7 +1050,8 @@ class Estimator:
                 num_points=est.num_points, solve_time_s=est.solve_time_s, smoothed=True,
             )
             yield replace(new, measurement=est.measurement, measurement_cov=est.measurement_cov,
-                          solve_status=est.solve_status)
+                          solve_status=est.solve_status, envelope_distance=est.envelope_distance,
+                          inlier_fraction=est.inlier_fraction)
 
     def _reshaped(self, rec: _FrameRecord) -> ShapeEstimate:
         """A history record's forward estimate with its shape recomputed (``keep_shapes=False``)."""

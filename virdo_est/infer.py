@@ -254,7 +254,9 @@ class LMConfig:
     noise_sigma: float = 0.005
     """Residual noise scale σ in normalised SDF units: residuals are divided by it before the robust loss."""
     robust: RobustLoss = "huber"
-    """Robust loss on r/σ: ``none`` (least squares), ``huber`` or ``cauchy``."""
+    """Robust loss on r/σ: ``none`` (least squares), ``huber`` or ``cauchy`` (the estimator's default, see
+    ``SolverConfig.lm``: its influence falls off for far outliers; non-convex, so a cold start can end in a
+    worse minimum more often than with Huber)."""
     robust_scale: float = 2.0
     """The robust loss's threshold in units of σ (outliers beyond it are down-weighted)."""
     initial_damping: float = 1e-3
@@ -276,8 +278,15 @@ class LMConfig:
     with a fitted noise level); ``fixed``: trust ``noise_sigma``."""
     min_data: int = 8
     """Fewer finite data residuals than this → NO_DATA."""
+    trust_radius: float | None = None
+    """Keep every iterate inside the prior's ellipsoid (v − μ)ᵀ Λ (v − μ) ≤ R² (R in prior standard deviations;
+    a trial point outside is pulled back radially onto it); a solve whose step only pushes against that bound
+    ends there (CONVERGED, message "on the trust-region bound"). None, or a problem without a prior: unbounded.
+    The estimator sets it from ``GuardConfig.trust_radius``."""
 
     def __post_init__(self) -> None:
+        if self.trust_radius is not None and not (math.isfinite(self.trust_radius) and self.trust_radius > 0):
+            raise ConfigError(f"lm config: trust_radius must be > 0 or None, got {self.trust_radius}")
         if self.max_iterations < 1:
             raise ConfigError(f"lm config: max_iterations must be >= 1, got {self.max_iterations}")
         if not self.noise_sigma > 0 or not self.robust_scale > 0:
@@ -326,6 +335,17 @@ class LevenbergMarquardtSolver:
         cost = float(rho.sum()) + (prior.cost(c) if prior is not None else 0.0)
         return cost, w
 
+    def _bounded(self, c: np.ndarray, prior: LatentPrior | None) -> tuple[np.ndarray, bool]:
+        """c pulled back radially onto the trust region's ellipsoid when outside it; and whether it was."""
+        radius = self.config.trust_radius
+        if radius is None or prior is None:
+            return c, False
+        dev = c - prior.mean
+        m2 = float(dev @ prior.precision @ dev)
+        if not m2 > radius * radius:
+            return c, False
+        return prior.mean + dev * (radius / math.sqrt(m2)), True
+
     def solve(self, problem: LatentProblem, init: np.ndarray | None = None) -> SolveResult:
         """Solve from ``init`` (d,) float (default: the prior mean, else zeros)."""
         cfg = self.config
@@ -341,6 +361,7 @@ class LevenbergMarquardtSolver:
             c = np.asarray(init, dtype=np.float64).reshape(d).copy()
         if not np.all(np.isfinite(c)):
             c = prior.mean.copy() if prior is not None else np.zeros(d)
+        c, _ = self._bounded(c, prior)
         r, J = problem.linearize(c)
         iterations = 1
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
@@ -363,14 +384,20 @@ class LevenbergMarquardtSolver:
                 break
             mahal = float(gn @ H @ gn)  # twice the decrease the undamped model predicts
             if mahal < cfg.step_tolerance:
-                c = c + gn  # within a fraction of a std of the optimum of this linearisation
+                c = self._bounded(c + gn, prior)[0]  # within a fraction of a std of this linearisation's optimum
                 status = SolveStatus.CONVERGED
                 break
             if iterations >= cfg.max_iterations:
                 break
             accepted = False
+            on_bound = False
             while True:
-                c_try = c + step
+                c_try, clipped = self._bounded(c + step, prior)
+                if clipped:
+                    moved = c_try - c
+                    if float(moved @ H @ moved) < cfg.step_tolerance:  # only pushing against the bound
+                        on_bound = True
+                        break
                 r_t, J_t = problem.linearize(c_try)
                 iterations += 1
                 finite = bool(np.all(np.isfinite(r_t)) and np.all(np.isfinite(J_t)))
@@ -385,6 +412,9 @@ class LevenbergMarquardtSolver:
                 step = _damped_step(H, g, lam)
                 if step is None:
                     break
+            if on_bound:
+                status, message = SolveStatus.CONVERGED, "on the trust-region bound"
+                break
             if not accepted:
                 if lam > cfg.max_damping:
                     if 0.5 * mahal < cfg.stall_decrease:  # no better point nearby: a (kinked) minimum
@@ -406,6 +436,12 @@ class LevenbergMarquardtSolver:
             n_eff = float(w[active].sum()) - d
             if n_eff > 0:
                 factor = float((w * (r / cfg.noise_sigma) ** 2)[active].sum()) / n_eff
+                data = np.abs(r[:n])[active[:n]]
+                if cfg.robust == "cauchy" and len(data) > d:
+                    # Cauchy weights fall below 1 inside the noise too, so the weighted sum above comes out ~0.6×
+                    # for Gaussian residuals: the median absolute residual gives the noise level instead (1.4826:
+                    # its ratio to σ for a normal distribution), unmoved by up to half the points being outliers
+                    factor = (1.4826 * float(np.median(data)) / cfg.noise_sigma) ** 2
                 if math.isfinite(factor) and factor > 0:
                     sigma_used = cfg.noise_sigma * math.sqrt(factor)
                     cov = _laplace_covariance(J, w, sigma_used, prior=prior)
