@@ -189,6 +189,10 @@ class ReplayReport:
     options: dict[str, Any]
     evaluation_s: float = 0.0
     """Time of the comparison with the truth sidecar (not part of ``wall_s``: evaluation, not replay)."""
+    input_notes: dict[str, int] = field(default_factory=dict)
+    """What the preprocessing met, frame by frame (``empty_crop``, ``no_tf``, ``no_wrench``, ``wrench_unusable``;
+    ``notes``: the preprocessor's notes). ``flags`` counts the flagged frames by their estimate's status (the
+    reason a frame was flagged: its counts add up to ``frames_flagged``)."""
 
     @property
     def realtime_factor_after_start(self) -> float:
@@ -311,6 +315,18 @@ def _check_outputs(log: Path, opts: ReplayOptions) -> None:
             raise ReplayError(f"{flag} {p}: the output directory {p.parent} does not exist")
         if p.exists() and (p.resolve() == log.resolve() or log.resolve() in p.resolve().parents):
             raise ReplayError(f"{flag} {p}: the output would overwrite the input log {log}")
+
+
+def flag_counts(results: list[FrameResult]) -> dict[str, int]:
+    """Flagged frames by reason (their estimate's status value, e.g. ``out_of_envelope``), largest count first:
+    the counts add up to the number of flagged frames."""
+    counts: dict[str, int] = {}
+    for r in results:
+        if bool(getattr(r.estimate, "flagged", False)):
+            status = getattr(r.estimate, "status", None)
+            key = str(getattr(status, "value", status or "flagged"))
+            counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def _process_frame(frame: Frame, pre: SessionPreprocessor, estimator: Any, flags: dict[str, int],
@@ -491,7 +507,8 @@ def accuracy_against_truth(results: list[FrameResult], truth_path: Path, *, scal
 # PNG report
 # ---------------------------------------------------------------------------------------------------------
 def write_png_report(results: list[FrameResult], path: Path, *, truth_path: Path | None, title: str) -> None:
-    """Deflection over time (estimate, and truth when known), solver residual, latent code; atomic."""
+    """Deflection over time (estimate, and truth when known; flagged frames marked by reason), solver residual,
+    latent code; atomic."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -502,14 +519,23 @@ def write_png_report(results: list[FrameResult], path: Path, *, truth_path: Path
     t0 = results[0].log_time_ns
     t = np.array([(r.log_time_ns - t0) / 1e9 for r in results])
     tip_est = np.array([float(np.linalg.norm(r.estimate.tip_deflection_m)) * 1e3 for r in results])
-    flagged = np.array([bool(r.estimate.flagged) for r in results])
+    reasons = np.array([str(getattr(r.estimate.status, "value", r.estimate.status)) if r.estimate.flagged else ""
+                        for r in results])
     resid = np.array([float(r.estimate.residual) for r in results])
     latent = np.stack([np.asarray(r.estimate.latent, dtype=np.float64) for r in results])
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
     ax = axes[0]
     ax.plot(t, tip_est, label="estimate", color="tab:blue")
-    if flagged.any():
-        ax.plot(t[flagged], tip_est[flagged], "x", color="tab:red", label="flagged frame")
+    # flagged frames, one marker and colour per reason (the JSON report's ``flags``), on the deflection and the
+    # residual
+    markers = "xo^sv+D*<>"
+    colours = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:grey"]
+    for i, (reason, n) in enumerate(flag_counts(results).items()):
+        sel = reasons == reason
+        style = {"marker": markers[i % len(markers)], "color": colours[i % len(colours)], "linestyle": "none",
+                 "markersize": 5, "fillstyle": "none"}
+        ax.plot(t[sel], tip_est[sel], label=f"flagged: {reason} ({n})", **style)
+        axes[1].plot(t[sel], np.maximum(resid[sel], 1e-12), **style)
     if truth_path is not None and truth_path.exists():
         with np.load(truth_path, allow_pickle=False) as z:
             keep = np.asarray(z["frame_written"], dtype=bool) if "frame_written" in z.files else None
@@ -763,11 +789,12 @@ def _replay_log(log_path: Path, options: ReplayOptions) -> ReplayReport:
         smooth=opts.smooth,
         tare=tare_note,
         topics=selection.as_dict(),
-        flags={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
+        flags=flag_counts(results),
         accuracy=accuracy,
         outputs=outputs,
         options=_options_dict(opts),
         evaluation_s=evaluation_s,
+        input_notes={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
     )
     if opts.json_report is not None:
         atomic_write(opts.json_report, json.dumps(report.to_dict(), indent=2, default=str) + "\n")

@@ -23,8 +23,10 @@ def _summary_table(report: object) -> str:
         "stages (s)        " + ", ".join(f"{k} {v:.2f}" for k, v in report.stage_s.items()),
         f"F/T compensation  {report.tare}",
     ]
-    if report.flags:
-        lines.append("flags             " + ", ".join(f"{k}: {v}" for k, v in sorted(report.flags.items())))
+    if report.flags:  # flagged frames by reason, largest count first
+        lines.append("flagged by reason " + ", ".join(f"{k} {v}" for k, v in report.flags.items()))
+    if report.input_notes:
+        lines.append("input notes       " + ", ".join(f"{k} {v}" for k, v in sorted(report.input_notes.items())))
     if report.accuracy is not None:
         a = report.accuracy
         lines.append(
