@@ -69,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bad-every", type=int, default=0, help="every N-th frame a bad one (0: none)")
     ap.add_argument("--record-range", action="store_true", help="record the training reactions in the model")
     ap.add_argument("--variants", default="guarded,unguarded,huber")
+    ap.add_argument("--mesh-codes", action="store_true",
+                    help="also time the mesh step alone (shape_from_latent, cold) at codes 10–500 σ from the training "
+                    "mean, with the default caps and with the former 30 + 30 iterations")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -160,6 +163,32 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:15s} {vname:10s} {1e3 * np.mean(cds):7.3f} {np.mean(tips):7.2f} {np.median(st):8.1f} "
                   f"{st.max():6.0f} {ratio:7.1f} {np.median(work):5.0f} {work.max():4d}  "
                   f"{', '.join(f'{k} {v}' for k, v in sorted(flags.items())) or '-'}", flush=True)
+    if args.mesh_codes:
+        from virdo_est.estimator import ShapeConfig
+
+        print(f"\nmesh step alone, cold, 6 codes per distance (σ: training-code stds): {'iterations':>10s} / ms max")
+        for name in names:
+            for label, shape in (("15 + 2 (default)", ShapeConfig()),
+                                 ("30 + 30 (before)", ShapeConfig(max_iter=30, fallback_max_iter=30))):
+                est = Estimator(model, object=name, config=EstimatorConfig(shape=shape))
+                info = est.info
+                if info.code_mean is None or info.code_std is None:
+                    continue
+                crng = np.random.default_rng(0)
+                u = np.asarray(seqs[name][-1].force_N)
+                cells = []
+                for dist in (10, 30, 100, 500):
+                    its, dts, conv = [], [], 0
+                    for _ in range(6):
+                        d = crng.standard_normal(len(info.code_mean))
+                        c = info.code_mean + dist * np.maximum(info.code_std, 0.02) * d / np.linalg.norm(d)
+                        t0 = time.perf_counter()
+                        _, _, ok = est.shape_from_latent(c, u)
+                        dts.append(time.perf_counter() - t0)
+                        its.append(est.last_shape_iterations)
+                        conv += int(ok)
+                    cells.append(f"{dist}σ: {max(its)} it / {1e3 * max(dts):.0f} ms ({conv}/6 conv.)")
+                print(f"  {name:15s} {label:17s} " + ", ".join(cells), flush=True)
     for vname, r in worst_ratio.items():
         print(f"{vname}: step max/median over the objects: mean {np.mean(r):.1f}, worst {np.max(r):.1f}")
     load1 = os.getloadavg()

@@ -251,9 +251,12 @@ class ShapeConfig:
     """Newton iterations of the model's damped float64 ``deformed_positions`` where the chord iterations did not
     converge (each costs about ten chord iterations: up to nine step-halving evaluations). Where that does not
     converge either, the frame's shape is the previous frame's (or the nominal one) with status
-    ``shape_not_converged``: no code makes a frame's mesh cost more than these caps. Measured on the shipped
-    model from a cold start at codes 20 / 30 / 100 σ from the training mean: 15 + 2 converged on 15 / 11 / 0 of 18
-    codes within 150 ms; the former 30 + 30 on 18 / 17 / 1 but took up to 2 s at 100 σ (``shape_from_latent``)."""
+    ``shape_not_converged``: no code makes a frame's mesh cost more than these caps. Measured with the shipped
+    model from a cold start (``benchmarks/estimator_guards.py --mesh-codes``, spatula / pole, 6 codes each at
+    10 / 30 / 100 / 500 training-code stds): these caps converged on 6 / 3 / 0 / 0 and 6 / 5 / 1 / 0 codes
+    with at most 8 iterations; the former 30 + 30 on 6 / 6 / 1 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran
+    32–33 iterations, 1.2–7.6 s a frame (0.2 s at most with these caps, on a loaded machine). Codes farther
+    than ``GuardConfig.envelope_sigma`` (25) are flagged before they reach the mesh."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
 
