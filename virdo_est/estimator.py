@@ -255,7 +255,7 @@ class ShapeConfig:
     model from a cold start (``benchmarks/estimator_guards.py --mesh-codes``, spatula / pole, 6 codes each at
     10 / 30 / 100 / 500 training-code stds): these caps converged on 6 / 3 / 0 / 0 and 6 / 5 / 1 / 0 codes
     with at most 8 iterations; the former 30 + 30 on 6 / 6 / 1 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran
-    32–33 iterations, 1.2–7.6 s a frame (0.2 s at most with these caps, on a loaded machine). Codes farther
+    32–33 iterations, 1.2–7.6 s a frame (0.4 s at most with these caps; timings on a loaded machine). Codes farther
     than ``GuardConfig.envelope_sigma`` (25) are flagged before they reach the mesh."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
