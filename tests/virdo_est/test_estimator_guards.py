@@ -11,17 +11,23 @@ clean estimate is the reference the guarded ones are compared with.
 from __future__ import annotations
 
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 import virdo_est
-from virdo_est.estimator import EstimateStatus, Estimator, EstimatorConfig, GuardConfig, SolverConfig
+from virdo_est.estimator import (
+    EstimateStatus,
+    Estimator,
+    EstimatorConfig,
+    GuardConfig,
+    ShapeConfig,
+    SolverConfig,
+)
 from virdo_est.filter import FilterConfig, FilterStatus
 from virdo_est.infer import LMConfig, SolveResult, SolveStatus
-from virdo_est.model import VirdoModel
+from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, ObjectInfo, VirdoModel
 from virdo_est.sequences import SequenceFrame, model_sequence
 
 OBJECT = "spatula"
@@ -131,16 +137,17 @@ def test_a_force_five_times_outside_the_training_range_is_flagged_not_fused(
     assert Estimator(model, object=OBJECT, config=EstimatorConfig(guard=GuardConfig(force_range_factor=3.0))
                      ).force_range_issue(twice) == ""
     assert est.force_range_issue(twice) != ""
-    linear = SimpleNamespace(**vars(model.config), deform_head="linear")
-    saved = model.config
-    try:
-        model.config = linear  # type: ignore[assignment]
-        lin = Estimator(model, object=OBJECT)
-    finally:
-        model.config = saved
-    assert lin.force_range_factor == 3.0
-    assert lin.force_range_issue(twice) == ""
-    assert lin.force_range_issue(5 * twice) != ""
+    for head, factor in (("paper", 1.0), ("linear", 3.0)):  # a small model of each head, same training range
+        cfg = ModelConfig(object_net=HypoNetConfig(hidden=16), deform_net=HypoNetConfig(hidden=16),
+                          object_hyper=HyperNetConfig(hidden=8), deform_hyper=HyperNetConfig(hidden=8),
+                          deform_head=head, profile_name="test")
+        bar = ObjectInfo("bar", np.zeros(3), 0.1, np.random.default_rng(0).uniform(-1, 1, (30, 3)),
+                         np.array([[0, 1, 2]]), reaction_lo_N=LO, reaction_hi_N=HI, reaction_max_N=UMAX)
+        small = Estimator(VirdoModel(cfg, [bar]).eval(), object="bar", config=EstimatorConfig(
+            shape=ShapeConfig(max_vertices=None)))
+        assert small.force_range_factor == factor
+        assert (small.force_range_issue(twice) == "") == (head == "linear")
+        assert small.force_range_issue(5 * twice) != ""
 
 
 def test_zero_force_on_a_model_trained_only_loaded_is_flagged(
