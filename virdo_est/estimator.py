@@ -16,6 +16,13 @@ A failure never stops a run: an empty or NaN cloud, a failed solve, a gated meas
 not converge gives a *flagged* :class:`ShapeEstimate` (status and reason say why), carrying the filter's
 prediction where there is one.
 
+Guards (:class:`GuardConfig`) keep a frame inside the model's range: the solve is robust (Cauchy loss) and
+bounded to a trust region around the prior; a frame whose code still lands outside the training codes'
+envelope (``out_of_envelope``), whose points the model does not explain (``poor_fit``) or whose force is
+outside the training reactions (``force_out_of_range``, not solved) is flagged, not fused, and its shape is
+the filter's prediction; the mesh step's Newton iterations are capped (:class:`ShapeConfig`). Each frame
+reports its work (``iterations``, ``shape_iterations``).
+
 The notebook example (the README's; it runs as a test)::
 
     import numpy as np
@@ -920,9 +927,6 @@ class Estimator:
                     res = self._maybe_reanchor(prob, res, prior)
                 else:
                     self._since_cold = 0
-                if res.ok and math.isfinite(res.residual):
-                    ema = self._residual_ema
-                    self._residual_ema = res.residual if ema is None else 0.8 * ema + 0.2 * res.residual
                 solve_time = time.perf_counter() - t0
             except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
                 res = None
@@ -943,6 +947,10 @@ class Estimator:
             reason = "solve gave no finite covariance"
         if ok and res is not None and prob is not None and guard is None:
             guard, dist, inliers = self._fit_guard(prob, res)
+        if ok and guard is None and res is not None and math.isfinite(res.residual):
+            # the running residual of accepted solves (a rejected cloud must not raise the re-anchoring bar)
+            ema = self._residual_ema
+            self._residual_ema = res.residual if ema is None else 0.8 * ema + 0.2 * res.residual
         if guard is not None:  # not fused; the shape: the prediction, under the last in-range force
             ok = False
             if guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE:
