@@ -140,10 +140,12 @@ class SolverConfig:
     lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy"))
     """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence
     falls off for far points (fingers, table, clutter) where Huber's stays constant. On held-out sequences of
-    the built-in tools with 30 % such points (``benchmarks/estimator_guards.py --outliers 0.3``) Huber needed the
-    full 10 iterations a frame and reached CD ×10³ 0.34 / 0.45 / 0.18 (spatula, slotted turner, pole), Cauchy 1
-    iteration and 0.31 / 0.41 / 0.15, the clean clouds' own figures (0.31 / 0.41 / 0.16); on clean clouds of
-    the six tools the mean CD was 0.264 against Huber's 0.267."""
+    three built-in tools with 30 % such points (``benchmarks/estimator_guards.py --objects
+    spatula,slotted_turner,pole --frames 60 --outliers 0.3``) Huber took a median of 11–12 linearisations and
+    mesh iterations a frame and reached CD ×10³ 0.36 / 0.45 / 0.17, Cauchy 3 and 0.31 / 0.41 / 0.14, as on
+    the clean clouds; on clean clouds of the six tools (``--frames 60``) the mean CD was 0.264 against Huber's
+    0.266. The noise scale stays ``noise_sigma`` in normalised units (0.6–1.05 mm on these tools): ``noise_m``
+    0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287 against 0.279 on four of them."""
     adam: AdamConfig = field(default_factory=AdamConfig)
     """Settings of the Adam baseline."""
     warm_start: Literal["filter", "previous", "cold"] = "filter"
