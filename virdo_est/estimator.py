@@ -145,7 +145,8 @@ class SolverConfig:
     mesh iterations a frame and reached CD ×10³ 0.36 / 0.45 / 0.17, Cauchy 3 and 0.31 / 0.41 / 0.14, as on
     the clean clouds; on clean clouds of the six tools (``--frames 60``) the mean CD was 0.264 against Huber's
     0.266. The noise scale stays ``noise_sigma`` in normalised units (0.6–1.05 mm on these tools): ``noise_m``
-    0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287 against 0.279 on four of them."""
+    0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287 against 0.279 on four of them (``--objects
+    spatula,slotted_turner,pole,spoon --frames 60 --variants guarded,noise0.5,noise1.0``)."""
     adam: AdamConfig = field(default_factory=AdamConfig)
     """Settings of the Adam baseline."""
     warm_start: Literal["filter", "previous", "cold"] = "filter"
