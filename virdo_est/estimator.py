@@ -300,23 +300,25 @@ class GuardConfig:
     envelope_sigma: float | None = 25.0
     """Flag a frame (``out_of_envelope``) whose solved code is farther than this from the training codes'
     mean, in their standard deviations (Mahalanobis, each std floored as below). None: no check. Set above
-    what good frames reach: on held-out sequences of the six built-in tools (90 frames each, the clouds of
-    ``benchmarks/estimator.py``) the solved codes reached 3.1–5.9 σ on four tools, 13.4 on the pole and 19.3 on
-    the slotted turner, whose held-out loads the model fits best with codes off the training distribution (CD
-    ×10³ 0.68 against 1.80 with the true contact's code on one such frame): a tighter envelope would flag
-    frames the model explains well."""
+    what good frames reach: on held-out sequences of the six built-in tools (60 frames each, the clouds of
+    ``benchmarks/estimator.py``) the shipped linear-head model's codes reached 2.9–6.8 σ; with the former
+    paper-head model 3.1–5.9 σ on four tools, 13.4 on the pole and 19.3 on the slotted turner, whose held-out
+    loads that model fitted best with codes off the training distribution (CD ×10³ 0.68 against 1.80 with the
+    true contact's code on one such frame): a tighter envelope would flag frames a model explains well."""
     envelope_std_floor: float = 0.02
     """Floor on each training-code std of that distance (latent units; as ``SolverConfig.prior_floor``)…"""
     envelope_std_rel_floor: float = 0.25
     """… and on this fraction of their mean std (a feature that barely varied in training is not a 1e-6
     wide envelope)."""
-    min_inlier_fraction: float | None = 0.4
+    min_inlier_fraction: float | None = 0.3
     """Flag a frame (``poor_fit``) where fewer of the solve's points than this fit the surface within the
     robust loss's threshold (``LMConfig.robust_scale`` σ): a cloud the model does not explain (another
-    object, a wrong crop). None: no check. Measured with the shipped model: clean held-out sequences 0.70 at
-    the least (5th percentile ≥ 0.84); with 30 % gross outliers 0.53–0.66; clouds of another built-in tool
-    0.31 (pole given the spatula's) and 0.34 (spoon given the paddle's), flagged, to 0.53–0.99 for tools of
-    similar shape (the slotted turner given the spatula's), whose codes stayed within 24 σ."""
+    object, a wrong crop). None: no check. Measured on held-out sequences with the shipped (linear-head) model:
+    clean clouds 0.52 at the least (5th percentile 0.59 on the slotted turner, ≥ 0.76 on the others); with
+    30 % gross outliers 0.37 at the least; clouds of another built-in tool 0.19 (the pole given the spatula's)
+    and 0.27 (the spoon given the paddle's), flagged, to 0.41–0.94 for tools of similar shape (the spatula
+    given the pole's, the slotted turner given the spatula's), whose codes stayed within 14 σ. (The former
+    paper-head model: clean ≥ 0.70, 30 % outliers ≥ 0.53, other tools 0.31–0.99.)"""
     force_check: bool = True
     """Flag a frame (``force_out_of_range``) whose force is outside the training range; it is not solved and
     its shape is the filter's prediction under the last in-range force (the nominal shape before any)."""

@@ -1,7 +1,7 @@
 """Flags by reason in a replay's outputs: the JSON report's ``flags`` (reason → count, adding up to
 ``frames_flagged``), the summary table and the PNG, on a simulated session replayed with a model whose
-recorded training reactions cover only half the session's peak load (the loaded frames beyond it are flagged
-``force_out_of_range``)."""
+recorded training reactions, widened by the guard's factor and margins, reach only half the session's peak load
+(the loaded frames beyond it are flagged ``force_out_of_range``)."""
 
 from __future__ import annotations
 
@@ -31,17 +31,20 @@ def test_flags_by_reason_in_the_report_the_table_and_the_png(tmp_path: Path) -> 
     assert peak > 1.0
     model = virdo_est.load_model()
     i = model.object_index(OBJECT)
-    half = 0.5 * peak
+    # a range whose widened limit (the model's default factor: 3 for the shipped linear head) is half the peak
+    factor = virdo_est.Estimator(model, object=OBJECT).force_range_factor
+    g = virdo_est.estimator.GuardConfig()
+    half = (0.5 * peak - g.force_margin_N) / (factor + g.force_margin)
     model.objects[i] = replace(model.objects[i], reaction_lo_N=np.full(3, -half), reaction_hi_N=np.full(3, half),
                                reaction_max_N=half)
-    path = save_model(model, tmp_path / "half_range.safetensors")
+    path = save_model(model, tmp_path / "narrow_range.safetensors")
     out = {"json": tmp_path / "r.json", "png": tmp_path / "r.png"}
     report = replay_log(info.log_path, ReplayOptions(model=str(path), json_report=out["json"],
                                                      png_report=out["png"], progress=False))
-    # the frames loaded clearly beyond the range (by more than the guard's margin and the F/T noise) are flagged
-    # for it, and no more than those loaded beyond its lower edge
-    g = virdo_est.estimator.GuardConfig()
-    limit = half + g.force_margin * half + g.force_margin_N
+    # the frames loaded clearly beyond the limit (by more than the F/T noise and the tare's error) are flagged for
+    # it, and no more than those loaded beyond its lower edge
+    limit = half + (factor - 1 + g.force_margin) * half + g.force_margin_N
+    assert limit == pytest.approx(0.5 * peak)
     n_true = np.linalg.norm(u_true, axis=1)
     n_flag = report.flags.get("force_out_of_range", 0)
     assert int(np.sum(n_true > limit + 0.3)) <= n_flag <= int(np.sum(n_true > limit - 0.3))
@@ -57,7 +60,8 @@ def test_flags_by_reason_in_the_report_the_table_and_the_png(tmp_path: Path) -> 
     assert f"force_out_of_range {n_flag}" in table
     assert "flagged by reason" in table
     assert out["png"].stat().st_size > 10_000
-    # with the shipped model (no recorded range) the same frames are estimated, not flagged for their force
+    # with the shipped model (its recorded range reaches far beyond this session's loads) the same frames are
+    # estimated, not flagged for their force
     plain = replay_log(info.log_path, ReplayOptions(model="default", progress=False))
     assert "force_out_of_range" not in plain.flags
     assert plain.frames_flagged < report.frames_flagged

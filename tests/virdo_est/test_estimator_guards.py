@@ -3,8 +3,8 @@ the training reactions, zero force on a model trained only on loaded scenes, a c
 the per-frame work of a sequence with bad frames (counted in iterations, not timed).
 
 The model is the one shipped in the package (its training-code statistics are in the file); the spatula's
-training reactions are set here (the shipped file predates them) to a loaded range along −z. Frames come from
-:func:`virdo_est.sequences.model_sequence`: points on the model's own deformed shape for known codes, so the
+training reactions are set here to a loaded range along −z (narrower than those the file records). Frames come
+from :func:`virdo_est.sequences.model_sequence`: points on the model's own deformed shape for known codes, so the
 clean estimate is the reference the guarded ones are compared with.
 """
 
@@ -34,6 +34,7 @@ OBJECT = "spatula"
 LO = np.array([-0.5, -0.5, -6.0])  # training reactions (N): loaded, along −z; zero is outside
 HI = np.array([0.5, 0.5, -2.0])
 UMAX = 6.05
+PAPER = EstimatorConfig(guard=GuardConfig(force_range_factor=1.0))  # the factor a paper-head model gets
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +85,7 @@ def test_a_cloud_with_30_percent_outliers_stays_near_the_clean_estimate(
     clean = Estimator(model, object=OBJECT).run([(f.points_m, f.force_N, f.t_ns) for f in frames])
     assert all(e.status is EstimateStatus.OK for e in clean)
     defl = max(1e3 * float(np.linalg.norm(e.deflection_m, axis=1).max()) for e in clean)
-    assert defl > 3.0  # mm: the frames bend (7 mm here)
+    assert defl > 3.0  # mm: the frames bend
     errs = {}
     for loss in ("cauchy", "huber", "none"):
         cfg = EstimatorConfig() if loss == "cauchy" else EstimatorConfig(solver=SolverConfig(lm=LMConfig(robust=loss)))
@@ -95,8 +96,9 @@ def test_a_cloud_with_30_percent_outliers_stays_near_the_clean_estimate(
             assert all(e.status is EstimateStatus.OK for e in out), [e.reason for e in out if e.flagged]
             assert all(0.5 < e.inlier_fraction < 0.8 for e in out)  # ~70 % of the points are the spatula's
     # bound: the default (Cauchy) estimate within 0.1 mm RMS of the clean one on average and 0.5 mm on every
-    # frame (measured: 0.04 / 0.22 mm; the frames' noise is 1e-3 normalised = 0.13 mm); Huber and least squares
-    # are dragged several times farther (measured 0.7 and 2.0 mm on average)
+    # frame (measured with the shipped model: 0.006 / 0.017 mm, with deflections up to 14 mm; the frames' noise
+    # is 1e-3 normalised = 0.13 mm); Huber and least squares are dragged farther (measured 0.23 and 1.7 mm on
+    # average)
     assert np.mean(errs["cauchy"]) < 0.1, errs["cauchy"]
     assert max(errs["cauchy"]) < 0.5, errs["cauchy"]
     assert np.mean(errs["huber"]) > 3 * np.mean(errs["cauchy"])
@@ -107,7 +109,7 @@ def test_a_force_five_times_outside_the_training_range_is_flagged_not_fused(
     model: VirdoModel, frames: list[SequenceFrame]
 ) -> None:
     est = Estimator(model, object=OBJECT)
-    assert est.force_range_factor == 1.0  # the paper's head: no extrapolation in u
+    assert est.force_range_factor == 3.0  # the shipped model's head is linear in u: 3× the range by default
     bad = 8
     out = []
     for i, f in enumerate(frames[:12]):
@@ -126,17 +128,16 @@ def test_a_force_five_times_outside_the_training_range_is_flagged_not_fused(
     assert np.allclose(e.latent, out[bad - 1].latent)
     assert _rms_mm(e.vertices_m, out[bad - 1].vertices_m) < 0.05  # within the inverse deformation's tolerance
     assert all(x.status is EstimateStatus.OK for i, x in enumerate(out) if i != bad)
-    # a per-axis excursion (in magnitude within range) is flagged too, naming the axis
-    f = frames[12]
-    e2 = est.step(f.points_m, np.array([3.0, 0.0, -3.0]), f.t_ns)
+    # with a paper-head model's factor (1: D does not extrapolate in u), a per-axis excursion (in magnitude within
+    # range) is flagged too, naming the axis, and twice the range is out; the default factor 3 accepts the latter
+    strict = Estimator(model, object=OBJECT, config=PAPER)
+    e2 = strict.step(frames[12].points_m, np.array([3.0, 0.0, -3.0]), frames[12].t_ns)
     assert e2.status is EstimateStatus.FORCE_OUT_OF_RANGE
     assert "u_x" in e2.reason
-    # relaxed: a larger factor accepts 2× the range; a model whose head is linear in u gets factor 3 by default
     f = frames[13]
     twice = f.force_N * 2 * UMAX / np.linalg.norm(f.force_N)
-    assert Estimator(model, object=OBJECT, config=EstimatorConfig(guard=GuardConfig(force_range_factor=3.0))
-                     ).force_range_issue(twice) == ""
-    assert est.force_range_issue(twice) != ""
+    assert strict.force_range_issue(twice) != ""
+    assert est.force_range_issue(twice) == ""
     for head, factor in (("paper", 1.0), ("linear", 3.0)):  # a small model of each head, same training range
         cfg = ModelConfig(object_net=HypoNetConfig(hidden=16), deform_net=HypoNetConfig(hidden=16),
                           object_hyper=HyperNetConfig(hidden=8), deform_hyper=HyperNetConfig(hidden=8),
@@ -153,7 +154,9 @@ def test_a_force_five_times_outside_the_training_range_is_flagged_not_fused(
 def test_zero_force_on_a_model_trained_only_loaded_is_flagged(
     model: VirdoModel, frames: list[SequenceFrame]
 ) -> None:
-    est = Estimator(model, object=OBJECT)
+    """With a paper-head model's factor (1): zero force is outside a loaded-only range. (A linear head's D is
+    zero at zero load: its default factor 3 lets zero through.)"""
+    est = Estimator(model, object=OBJECT, config=PAPER)
     zero = np.zeros(3)
     first = [est.step(f.points_m, zero, f.t_ns) for f in frames[:3]]  # at rest: before any in-range force
     for e in first:
@@ -170,11 +173,13 @@ def test_zero_force_on_a_model_trained_only_loaded_is_flagged(
     assert _rms_mm(again.vertices_m, loaded[-1].vertices_m) < 0.05
     # a model file without training reactions has no such check (None fields: no check)
     plain = virdo_est.load_model()
-    assert plain.objects[plain.object_index(OBJECT)].reaction_max_N is None
-    e = Estimator(plain, object=OBJECT).step(frames[0].points_m, zero, frames[0].t_ns)
+    j = plain.object_index(OBJECT)
+    plain.objects[j] = replace(plain.objects[j], reaction_lo_N=None, reaction_hi_N=None, reaction_max_N=None)
+    e = Estimator(plain, object=OBJECT, config=PAPER).step(frames[0].points_m, zero, frames[0].t_ns)
     assert e.status is not EstimateStatus.FORCE_OUT_OF_RANGE
     # nor with the check turned off
-    off = Estimator(model, object=OBJECT, config=EstimatorConfig(guard=GuardConfig(force_check=False)))
+    off = Estimator(model, object=OBJECT, config=EstimatorConfig(guard=GuardConfig(force_check=False,
+                                                                                   force_range_factor=1.0)))
     assert off.step(frames[0].points_m, zero, frames[0].t_ns).status is not EstimateStatus.FORCE_OUT_OF_RANGE
 
 
