@@ -255,18 +255,19 @@ class ShapeConfig:
     depth noise and the estimates' own error; 5e-5 took 1.25× the Newton steps, 1e-5 2.2×)."""
     max_iter: int = 15
     """Chord-Newton iterations of a frame's inverse deformation (float32, the Jacobian reused while it
-    contracts). Started from the previous frame's vertices it needs 1–3 on the built-in tools' sequences (at most
-    7 in 540 frames of ``benchmarks/estimator_guards.py``)."""
+    contracts). Started from the previous frame's vertices it needs 1–2 on the built-in tools' held-out sequences
+    with the shipped model (at most 2 in 360 frames; 7 with the former paper-head model)."""
     fallback_max_iter: int = 2
     """Newton iterations of the model's damped float64 ``deformed_positions`` where the chord iterations did not
     converge (each costs about ten chord iterations: up to nine step-halving evaluations). Where that does not
     converge either, the frame's shape is the previous frame's (or the nominal one) with status
     ``shape_not_converged``: no code makes a frame's mesh cost more than these caps. Measured with the shipped
-    model from a cold start (``benchmarks/estimator_guards.py --mesh-codes``, spatula / pole, 6 codes each at
-    10 / 30 / 100 / 500 training-code stds): these caps converged on 6 / 3 / 0 / 0 and 6 / 5 / 1 / 0 codes
-    with at most 8 iterations; the former 30 + 30 on 6 / 6 / 1 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran
-    32–33 iterations, 1.2–7.6 s a frame (0.4 s at most with these caps; timings on a loaded machine). Codes farther
-    than ``GuardConfig.envelope_sigma`` (25) are flagged before they reach the mesh."""
+    (linear-head) model from a cold start (``benchmarks/estimator_guards.py --objects spatula,pole --frames 10
+    --variants guarded --mesh-codes``, 6 codes each at 10 / 30 / 100 / 500 training-code stds): these caps
+    converged on 6 / 5 / 2 / 0 (spatula) and 6 / 6 / 1 / 0 (pole) codes in at most 0.15 s; the former 30 + 30
+    on 6 / 6 / 3 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran 32–33 iterations, 0.85–4.7 s a frame (the
+    former paper-head model: up to 7.6 s). Codes farther than ``GuardConfig.envelope_sigma`` (25) are flagged
+    before they reach the mesh."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
 
