@@ -139,14 +139,18 @@ class SolverConfig:
     """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
     lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy"))
     """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence
-    falls off for far points (fingers, table, clutter) where Huber's stays constant. On held-out sequences of
-    three built-in tools with 30 % such points (``benchmarks/estimator_guards.py --objects
-    spatula,slotted_turner,pole --frames 60 --outliers 0.3``) Huber took a median of 11–12 linearisations and
-    mesh iterations a frame and reached CD ×10³ 0.36 / 0.45 / 0.17, Cauchy 3 and 0.31 / 0.41 / 0.14, as on
-    the clean clouds; on clean clouds of the six tools (``--frames 60``) the mean CD was 0.264 against Huber's
-    0.266. The noise scale stays ``noise_sigma`` in normalised units (0.6–1.05 mm on these tools): ``noise_m``
-    0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287 against 0.279 on four of them (``--objects
-    spatula,slotted_turner,pole,spoon --frames 60 --variants guarded,noise0.5,noise1.0``)."""
+    falls off for far points (fingers, table, clutter) where Huber's stays constant. Measured with the shipped
+    (linear-head) model on held-out sequences (``benchmarks/estimator_guards.py --frames 60``): with 30 % such
+    points (``--objects spatula,slotted_turner,pole --outliers 0.3 --variants guarded,huber``) Cauchy took a
+    median of 2–3 linearisations and mesh iterations a frame against Huber's 4–7, with tip errors 1.35 / 1.81 /
+    1.58 mm against 1.52 / 1.79 / 1.97 (CD ×10³ 0.29 / 0.38 / 0.08 with both); on clean clouds of the six tools
+    Huber is a little better (mean CD ×10³ 0.228 against 0.232, tip error 1.32 against 1.41 mm). A model
+    frame of ``tests/virdo_est/test_estimator_guards.py`` moves 0.006 mm with 30 % outliers under Cauchy, 0.23
+    mm under Huber. (With the former paper-head model the outlier sequences gave CD 0.31 / 0.41 / 0.14 against
+    Huber's 0.36 / 0.45 / 0.17.) The noise scale stays ``noise_sigma`` in normalised units (0.6–1.05 mm on
+    these tools): with the former model ``noise_m`` 0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287
+    against 0.279 on four of them (``--objects spatula,slotted_turner,pole,spoon --variants
+    guarded,noise0.5,noise1.0``)."""
     adam: AdamConfig = field(default_factory=AdamConfig)
     """Settings of the Adam baseline."""
     warm_start: Literal["filter", "previous", "cold"] = "filter"
