@@ -2,17 +2,20 @@
 
 External log fixtures (real files written by ROS tooling) are found through one setting: the environment
 variable ``VIRDO_EST_FIXTURES``, default ``../shared/fixtures`` relative to the repository root. Tests that
-need them skip with the reason when the folder is absent.
+need them skip with the reason when the folder is absent. ``tests/usertools.py`` (users' tools built from
+primitives) is importable by every test as ``usertools``.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the test helpers (usertools) import by name
 
 
 def fixtures_dir() -> Path:
