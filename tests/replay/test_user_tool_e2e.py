@@ -2,7 +2,7 @@
 
 The tool is none of the built-ins (tests/usertools.py: a wide blade on a thick handle, its own fixture, every
 load of its spec in the x–z plane: the load set that blew up the per-axis force normalisation). It goes through
-the user's steps with defaults only: ``dataset make`` (a 6 mm FEM mesh) → ``train`` (the default schedule and head) →
+the user's steps with defaults only: ``dataset make`` → ``train`` (the default schedule and head) →
 ``simulate --dataset`` (gripper fingers over the fixture, unloaded for a second, a gentle ramp) → ``replay`` with
 no calibration file and no option beyond the object frame. Ground truth is the simulator's FEM sidecar.
 """
@@ -20,15 +20,13 @@ from click.testing import CliRunner
 from usertools import write_blade
 
 from replay.cli import main
-from replay.simulate import CameraConfig, FTConfig, LoadConfig, RigConfig, SessionConfig, simulate_session
-
-CAMERA = CameraConfig(width=320, height=240, focal_px=308.0, rate_hz=15.0)
+from replay.simulate import LoadConfig, RigConfig, SessionConfig, simulate_session
 
 
 @pytest.fixture(scope="module")
 def blade_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
     tmp = tmp_path_factory.mktemp("e2e")
-    tool = write_blade(tmp / "tool", mesh_size_m=0.006)
+    tool = write_blade(tmp / "tool")
     runner = CliRunner()
     data = tmp / "data"
     r = runner.invoke(main, ["dataset", "make", str(data), "--mesh", str(tool.mesh), "--spec", str(tool.spec),
@@ -54,9 +52,8 @@ def _replay(log: Path, model: Path, tmp: Path, name: str) -> dict[str, Any]:
 def replays(blade_model: tuple[Path, Path, str], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     data, model, name = blade_model
     tmp = tmp_path_factory.mktemp("e2e_runs")
-    cfg = SessionConfig(dataset=str(data), object=name, frames=75, camera=CAMERA, seed=2, format="ros2",
-                        ft=FTConfig(noise_force_N=0.03, noise_torque_Nm=0.002),
-                        load=LoadConfig(static_s=1.0, ramp_s=1.2, move_frac=0.2, release_frac=0.1))
+    cfg = SessionConfig(dataset=str(data), object=name, frames=150, seed=2, format="ros2",
+                        load=LoadConfig(static_s=1.0, ramp_s=1.2))
     out = {}
     for label, c in (("fingers", cfg), ("no_fingers", replace(cfg, rig=RigConfig(gripper=False)))):
         info = simulate_session(tmp / label, config=c)
@@ -69,16 +66,17 @@ def test_a_users_tool_replays_with_defaults_only(replays: dict[str, Any]) -> Non
     rep = replays["fingers"]
     # every frame estimated (none flagged, so none after the tare's rest stretch either)
     assert rep["frames_flagged"] == 0, rep["flags"]
-    assert rep["frames_estimated"] == rep["frames"] == 75
+    assert rep["frames_estimated"] == rep["frames"] == 150
     assert "gripper excluded" in rep["crop_exclusion"]  # the spec's fixture, from the model file
     assert rep["model_notes"] == []
     a = rep["accuracy"]
-    print("E2E", {k: round(v, 6) for k, v in a.items()}, replays["no_fingers"]["accuracy"]["surface_err_m_rms"])
-    # a 1-minute model on a coarse dataset: the surface within half the undeformed shape's error, the tip
-    # within 35 % of the true tip deflection, the bend at rest below 0.3 mm (measured: see the closing note)
-    assert a["surface_err_m_rms"] < 0.5 * a["nominal_surface_err_m_rms"]
-    assert a["tip_deflection_err_frac"] < 0.35
-    assert a["bend_at_rest_m_mean"] < 3e-4
+    # issue 14's goals: the surface within a third of the undeformed shape's error (measured 0.16 against
+    # 0.71 mm), the tip within 20 % of the true tip deflection (11.5 %); the bend at rest is the F/T noise
+    # (0.03-0.05 N a sample) times the tool's compliance (measured 0.25 mm; bound 0.35 mm)
+    assert a["surface_err_m_rms"] < a["nominal_surface_err_m_rms"] / 3
+    assert a["surface_err_m_rms"] < 6e-4
+    assert a["tip_deflection_err_frac"] < 0.2
+    assert a["bend_at_rest_m_mean"] < 3.5e-4
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")

@@ -96,6 +96,22 @@ def test_smoke_training_reaches_stated_sdf_error(data: TrainingData) -> None:
     assert result.epochs_run == {"nominal": 600, "deform": 60}
     # O and α were frozen in stage 2: the object module equals the stage-1 result (checked via history CD)
     assert [r.stage for r in result.history].count("deform") == 60
+    # this small ReLU model kills contact-feature units on these shapes: the end-of-training check names them
+    assert result.warnings
+    assert all("contact feature unit(s)" in w and "dead" in w for w in result.warnings)
+    assert {w.split("'")[1] for w in result.warnings} <= {"sphere", "box"}
+
+
+def test_leaky_contact_features_cannot_die(data: TrainingData) -> None:
+    """The fc1 pre-activations of every contact set pushed negative (what kills ReLU units in training):
+    ReLU features are all 0 and the health check says so; leaky ones still vary with the contact."""
+    for act, dead in (("relu", True), ("leaky_relu", False)):
+        cfg = dataclasses.replace(smoke_config().model, contact_activation=act)
+        model = VirdoModel(cfg, data.objects)
+        with torch.no_grad():
+            model.force.fc1.bias.fill_(-5.0)
+        problems = train_mod.contact_feature_health(model, data)
+        assert bool(problems) == dead, problems
 
 
 def test_broken_loss_fails_the_smoke_training(data: TrainingData, monkeypatch: pytest.MonkeyPatch) -> None:
