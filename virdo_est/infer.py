@@ -30,7 +30,7 @@ import itertools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -518,6 +518,10 @@ class HyperAffine:
     spans: list[tuple[int, int]]  # rows lo:hi of each MLP in the stack
     shapes: tuple[tuple[int, int], ...]  # the hypo-network's (out, in) layers as θ_d has them (3 outputs)
     linear: bool = False
+    folds: tuple[Tensor, ...] = ()
+    """The linear head: the last hypo layer's MLP outputs (weight, bias of its weight target; weight, bias of its
+    bias target) rearranged j-major, (3, …), so that folding with ũ is one vector–matrix product each."""
+    _cache: dict[bytes, list[tuple[Tensor, Tensor]]] = field(default_factory=dict, compare=False, repr=False)
     """The linear head (``deform_head == "linear"``): A_u is empty (z does not see the force) and the MLPs of
     the last hypo layer generate J (9 outputs); :meth:`lasts_for` folds those MLPs' last layers with ũ, which
     is the same as folding their output (the fold is linear), so θ_d comes out with 3 outputs."""
@@ -544,12 +548,19 @@ class HyperAffine:
             bounds = np.cumsum([0] + [a.shape[0] for a in Ac])
             linear = bool(model.linear_head)
             shapes = list(model.deform_hyper.shapes)
+            folds: tuple[Tensor, ...] = ()
             if linear:
                 shapes[-1] = (3, shapes[-1][1])
+                width = shapes[-1][1]
+                (Ww, bw), (Wb, bb) = lasts[-2], lasts[-1]  # the last hypo layer's weight and bias targets
+                folds = (Ww.reshape(3, 3, -1).transpose(0, 1).reshape(3, -1).contiguous(),
+                         bw.reshape(3, 3, width).transpose(0, 1).reshape(3, -1).contiguous(),
+                         Wb.reshape(3, 3, -1).transpose(0, 1).reshape(3, -1).contiguous(),
+                         bb.reshape(3, 3).t().contiguous())
             return cls(
                 int(obj_idx), torch.cat(Ac), torch.cat(Au), torch.cat(b0), model.u_mean.detach().double().clone(),
                 model.u_std.detach().double().clone(), lasts,
-                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)], tuple(shapes), linear,
+                [(int(a), int(b)) for a, b in itertools.pairwise(bounds)], tuple(shapes), linear, folds,
             )
 
     def lasts_for(self, force_N: np.ndarray | None) -> list[tuple[Tensor, Tensor]]:
@@ -560,17 +571,20 @@ class HyperAffine:
         if force_N is None:
             raise InferenceError("the linear deformation head needs a force: estimating the force jointly with "
                                  "c is supported for the paper head only")
-        ut = torch.as_tensor(np.asarray(force_N, dtype=np.float64).reshape(3) / self.u_std.numpy(),
-                             dtype=torch.float32)
+        u = np.asarray(force_N, dtype=np.float64).reshape(3)
+        key = u.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:  # a frame's problem and its mesh use the same force
+            return hit
+        ut = torch.as_tensor(u / self.u_std.numpy(), dtype=torch.float32)
         out = list(self.lasts)
-        nl = len(self.shapes)
         width = self.shapes[-1][1]
-        jw, jb = 2 * (nl - 1), 2 * (nl - 1) + 1
-        W, b = self.lasts[jw]  # (9·width, hid), (9·width,)
-        out[jw] = (torch.einsum("ijhk,j->ihk", W.reshape(3, 3, width, -1), ut).reshape(3 * width, -1),
-                   torch.einsum("ijh,j->ih", b.reshape(3, 3, width), ut).reshape(-1))
-        W, b = self.lasts[jb]  # (9, hid), (9,)
-        out[jb] = (torch.einsum("ijk,j->ik", W.reshape(3, 3, -1), ut), b.reshape(3, 3) @ ut)
+        hid = self.lasts[-1][0].shape[1]
+        Fw, Fbw, Fb, Fbb = self.folds
+        out[-2] = ((ut @ Fw).reshape(3 * width, hid), ut @ Fbw)  # J's rows contracted with ũ
+        out[-1] = ((ut @ Fb).reshape(3, hid), ut @ Fbb)
+        self._cache.clear()
+        self._cache[key] = out
         return out
 
     def theta(self, c: np.ndarray, force_N: np.ndarray) -> HypoParams:
