@@ -680,6 +680,10 @@ def tip_deflections(
             nominal[obj.name] = _array(obj.nominal(), "surface_nodes", f"dataset object {obj.name!r} nominal.npz",
                                        ndim=2, shape_tail=(3,))
         where = f"dataset object {obj.name!r} bc {bc.bc}"
+        solver = (getattr(bc, "meta", None) or {}).get("solver", "linear")
+        if force_scale != 1.0 and solver != "linear":
+            raise DatasetError(f"{where}: force_scale {force_scale:g} scales the FEM's deflection, which is exact "
+                               f"only for linear elasticity; this BC was solved with {solver!r}")
         arrays = bc.arrays()
         nodes_def = _array(arrays, "surface_nodes", where, ndim=2, shape_tail=(3,))
         out.append(_tip_deflection(model, idx, arrays, nodes_nom=nominal[obj.name], nodes_def=nodes_def,

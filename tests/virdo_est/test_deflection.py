@@ -15,6 +15,8 @@ import pytest
 import torch
 import trimesh
 
+from virdo_est.dataset import load_dataset
+from virdo_est.errors import DatasetError
 from virdo_est.evaluate import summarise_deflections, tip_deflections
 from virdo_est.model import load_model
 
@@ -93,6 +95,11 @@ def test_a_load_beyond_the_trained_range_scales_the_deflection(bar_models) -> No
     assert frac_far < 0.6  # the 30-second model's own in-range error (measured 0.42)
     paper = tip_deflections(models["paper"], data, "test", force_scale=scale)[0]
     assert paper.error_m > far.error_m
+    # the scaled truth is only the FEM's for a linear-elastic BC: a nonlinear one is refused, naming the BC
+    ds = load_dataset(data)
+    next(b for b in ds.bcs if b.split == "test").meta["solver"] = "neo-hookean"
+    with pytest.raises(DatasetError, match=r"bc 6: force_scale .* solved with 'neo-hookean'"):
+        tip_deflections(model, ds, "test", force_scale=scale)
 
 
 def test_the_shipped_model_does_not_bend_at_zero_load() -> None:
