@@ -29,7 +29,7 @@ import enum
 import itertools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
@@ -499,6 +499,72 @@ def _failed(d: int, status: SolveStatus, message: str, t0: float) -> SolveResult
 # --------------------------------------------------------------------------------------------- VIRDO
 
 
+class _PatternCache:
+    """θ_d as an affine map of the latent while Ψ_d's ReLU pattern holds, kept across calls.
+
+    Each hyper-network MLP is θ_j(v) = W_j relu(A_j v + b_j) + bl_j; for a fixed pattern m_j (which hidden units
+    are on) that is T_j v + t_j with T_j = W_j (m_j ⊙ A_j) and t_j = W_j (m_j ⊙ b_j) + bl_j. A warm solve's
+    linearisations, and the next frame's, mostly share the pattern, so θ_d and its tangents then cost one
+    (numel × d) product instead of a pass over the (numel × hidden) last layers (5 MB for the cpu profile:
+    2.4 → ~0.2 ms a linearisation, ``benchmarks/estimator_parts.py``); a changed pattern costs a rank-r update
+    of the span (r flipped units), a full recompute when r is large, when the span's weights change (the
+    linear head's force-folded last layer) and every ``refresh_every`` updates (float32 round-off stays at the
+    level of a direct product: the rank updates add one rounding each).
+    """
+
+    refresh_every = 32
+    max_flips = 8
+
+    def __init__(self) -> None:
+        # per span: (W, bl, mask, T (numel, d), t (numel,), updates since the last full product)
+        self._state: dict[int, tuple[Tensor, Tensor, Tensor, Tensor, Tensor, int]] = {}
+        self._key: tuple[int, int] | None = None
+        self.rank_updates = 0  # span updates by flipped units, and full products (counts, for tests and benchmarks)
+        self.full_products = 0
+
+    def evaluate(
+        self, spans: Sequence[tuple[int, int]], lasts: Sequence[tuple[Tensor, Tensor]], A: Tensor, b: Tensor,
+        v: Tensor,
+    ) -> tuple[list[Tensor], list[Tensor]]:
+        """Each MLP's output (numel_j,) at v (d,) and its Jacobian T_j (numel_j, d), for the stacked
+        pre-activation map (A (Σ hid, d), b) — the same tensors from call to call (a new A or b drops the
+        cache)."""
+        key = (id(A), id(b))
+        if key != self._key:
+            self._state.clear()
+            self._key = key
+        active = torch.addmv(b, A, v) > 0
+        outs, tans = [], []
+        for j, ((lo, hi), (W, bl)) in enumerate(zip(spans, lasts, strict=True)):
+            m = active[lo:hi]
+            st = self._state.get(j)
+            if st is not None and st[0] is W and st[1] is bl and st[5] < self.refresh_every:
+                flips = torch.nonzero(m != st[2]).reshape(-1)
+                if len(flips) == 0:
+                    T, t, n = st[3], st[4], st[5]
+                elif len(flips) <= self.max_flips:
+                    sign = m[flips].to(W.dtype) * 2.0 - 1.0
+                    Wf = W[:, flips] * sign  # the flipped units' columns, + on / − off
+                    T = st[3] + Wf @ A[lo:hi][flips]
+                    t = st[4] + Wf @ b[lo:hi][flips]
+                    n = st[5] + 1
+                    self.rank_updates += 1
+                else:
+                    st = None
+            else:
+                st = None
+            if st is None:
+                mf = m.to(W.dtype)
+                T = W @ (A[lo:hi] * mf[:, None])
+                t = W @ (b[lo:hi] * mf) + bl
+                n = 0
+                self.full_products += 1
+            self._state[j] = (W, bl, m, T, t, n)
+            outs.append(torch.addmv(t, T, v))
+            tans.append(T)
+        return outs, tans
+
+
 @dataclass(frozen=True)
 class HyperAffine:
     """Ψ_d's hidden pre-activations as an affine function of the latent c and the normalised force ũ, for one
@@ -522,6 +588,8 @@ class HyperAffine:
     """The linear head: the last hypo layer's MLP outputs (weight, bias of its weight target; weight, bias of its
     bias target) rearranged j-major, (3, …), so that folding with ũ is one vector–matrix product each."""
     _cache: dict[bytes, list[tuple[Tensor, Tensor]]] = field(default_factory=dict, compare=False, repr=False)
+    _pre: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict, compare=False, repr=False)
+    _pattern: _PatternCache = field(default_factory=_PatternCache, compare=False, repr=False)
     """The linear head (``deform_head == "linear"``): A_u is empty (z does not see the force) and the MLPs of
     the last hypo layer generate J (9 outputs); :meth:`lasts_for` folds those MLPs' last layers with ũ, which
     is the same as folding their output (the fold is linear), so θ_d comes out with 3 outputs."""
@@ -592,7 +660,9 @@ class HyperAffine:
         one product per MLP instead of its module calls."""
         A, b = self.pre_activation(force_N)
         with torch.no_grad():
-            return self.theta_at(A, b, torch.as_tensor(np.asarray(c, dtype=np.float32)), self.lasts_for(force_N))
+            v = torch.as_tensor(np.asarray(c, dtype=np.float32))
+            outs, _ = self._pattern.evaluate(self.spans, self.lasts_for(force_N), A, b, v)
+            return HypoParams(*self.pack(outs))
 
     def theta_at(
         self, A: Tensor, b: Tensor, v: Tensor, lasts: Sequence[tuple[Tensor, Tensor]] | None = None
@@ -627,15 +697,34 @@ class HyperAffine:
             if self.linear:  # z does not see the force (it enters through the folded last layer)
                 if force_N is None:
                     self.lasts_for(None)  # raises: joint force estimation needs the paper head
-                return self.A_c.float().contiguous(), self.b0.float().contiguous()
+                return self._fixed_pre("linear", lambda: (self.A_c, self.b0))
             if force_N is None:  # ũ = (u − ū)/σ_u: A_u ũ = (A_u/σ_u) u − A_u (ū/σ_u)
-                A = torch.cat([self.A_c, self.A_u / self.u_std], dim=1)
-                b = self.b0 - self.A_u @ (self.u_mean / self.u_std)
-            else:
-                u = torch.as_tensor(np.asarray(force_N, dtype=np.float64).reshape(3))
-                A = self.A_c
-                b = self.b0 + self.A_u @ ((u - self.u_mean) / self.u_std)
+                return self._fixed_pre("joint", lambda: (torch.cat([self.A_c, self.A_u / self.u_std], dim=1),
+                                                         self.b0 - self.A_u @ (self.u_mean / self.u_std)))
+            u = torch.as_tensor(np.asarray(force_N, dtype=np.float64).reshape(3))
+            A = self.A_c
+            b = self.b0 + self.A_u @ ((u - self.u_mean) / self.u_std)
             return A.float().contiguous(), b.float().contiguous()
+
+
+    def _fixed_pre(self, name: str, make: Callable[[], tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+        """A force-independent (A, b), made once in float32: the same tensors for every frame, which keeps
+        :class:`_PatternCache` warm from frame to frame."""
+        hit = self._pre.get(name)
+        if hit is None:
+            A, b = make()
+            hit = self._pre[name] = (A.float().contiguous(), b.float().contiguous())
+        return hit
+
+    def theta_and_tangents(
+        self, A: Tensor, b: Tensor, v: Tensor, lasts: Sequence[tuple[Tensor, Tensor]]
+    ) -> tuple[HypoParams, HypoParams]:
+        """θ_d at v (d,) for (A, b) of :meth:`pre_activation` and ``lasts`` of :meth:`lasts_for`, and its d
+        tangents (a tangent HypoParams, leading axis d), through the pattern cache (no autograd)."""
+        outs, tans = self._pattern.evaluate(self.spans, lasts, A, b, v)
+        w, bb = self.pack(outs)
+        dw, db = self.pack([T.t() for T in tans], tangent=True)
+        return HypoParams(w, bb), HypoParams(dw, db)
 
 
 class VirdoLatentProblem(LatentProblem):
@@ -721,21 +810,12 @@ class VirdoLatentProblem(LatentProblem):
 
     # -- θ_d(v) and its tangents
     def _theta(self, v: Tensor) -> HypoParams:
-        return self._aff.theta_at(self._A_all, self._b_all, v, self._lasts)
+        if torch.is_grad_enabled():  # differentiable (Adam back-propagates through θ_d; jacfwd pushes tangents)
+            return self._aff.theta_at(self._A_all, self._b_all, v, self._lasts)
+        return self._aff.theta_and_tangents(self._A_all, self._b_all, v, self._lasts)[0]  # evaluate(): no grad
 
     def _theta_with_tangents(self, v: Tensor) -> tuple[HypoParams, HypoParams]:
-        outs, touts = [], []
-        pre = torch.addmv(self._b_all, self._A_all, v)
-        active = pre > 0
-        # (Σ hid, 1 + d): the hidden activation and its d tangents, zero where the ReLU is off
-        cols = torch.cat([pre.unsqueeze(1), self._A_all], dim=1).mul_(active.unsqueeze(1))
-        for (lo, hi), (W, bl) in zip(self._aff.spans, self._lasts, strict=True):
-            res = W @ cols[lo:hi]  # (numel, 1 + d)
-            outs.append(res[:, 0] + bl)
-            touts.append(res[:, 1:].t())  # (d, numel)
-        w, bb = self._aff.pack(outs)
-        dw, db = self._aff.pack(touts, tangent=True)
-        return HypoParams(w, bb), HypoParams(dw, db)
+        return self._aff.theta_and_tangents(self._A_all, self._b_all, v, self._lasts)
 
     def _finish(self, s: Tensor) -> Tensor:
         if self.n_free == 0:

@@ -284,3 +284,44 @@ def test_residual_near_is_first_order_accurate(model: VirdoModel) -> None:
     dc = rng.normal(0, 1e-3, K)
     exact = float(np.abs(prob.evaluate(c + dc)).mean())
     assert prob.residual_near(c + dc) == pytest.approx(exact, rel=0.05)
+
+
+def test_pattern_cache_follows_a_walk_of_the_code_through_many_relu_patterns(model: VirdoModel) -> None:
+    """θ_d and its tangents through the pattern cache (rank updates of flipped units, refreshes) equal the
+    hyper-network's own value and torch.func.jacfwd's Jacobian at every step of a random walk of c that flips
+    Ψ_d's ReLU units on and off — small steps (few flips: rank updates) and jumps (many: full products), more
+    steps than the refresh period, and force changes in between (the linear head's folded layer changes).
+    Tolerance: float32 products over 16-wide hidden layers, relative 1e-5 of each target's largest entry, at
+    least 10× the round-off of either path on any CPU."""
+    aff = HyperAffine.of(model, 0)
+    rng = np.random.default_rng(7)
+    c = rng.normal(0, 0.5, K)
+    flips_seen = full_seen = 0
+    prev_active = None
+    for step in range(80):
+        c = c + rng.normal(0, 0.02 if step % 10 else 1.0, K)
+        u = U if step < 40 else -2.0 * U
+        A, b = aff.pre_activation(u)
+        lasts = aff.lasts_for(u)
+        v = torch.as_tensor(c, dtype=torch.float32)
+        active = (torch.addmv(b, A, v) > 0).numpy()
+        if prev_active is not None:
+            n = int((active != prev_active).sum())
+            flips_seen += 0 < n <= 8
+            full_seen += n > 8
+        prev_active = active
+        with torch.no_grad():
+            th, dth = aff.theta_and_tangents(A, b, v, lasts)
+            ref = aff.theta_at(A, b, v, lasts)
+        jac = torch.func.jacfwd(
+            lambda x: torch.cat([t.reshape(-1) for t in aff.theta_at(A, b, x, lasts).tensors()])  # noqa: B023
+        )(v)
+        got = torch.cat([t.reshape(-1) for t in th.tensors()])
+        want = torch.cat([t.reshape(-1) for t in ref.tensors()])
+        assert torch.allclose(got, want, atol=1e-5 * float(want.abs().max()))
+        got_j = torch.cat([t.reshape(K, -1) for t in dth.tensors()], dim=1).t()
+        assert torch.allclose(got_j, jac, atol=1e-5 * float(jac.abs().max()))
+    assert flips_seen >= 10  # the walk flipped a few units at a time,
+    assert full_seen >= 2  # and many
+    if model.linear_head:  # (A, b) are the same for every force: the cache lived through the walk
+        assert aff._pattern.rank_updates >= 10
