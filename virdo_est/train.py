@@ -186,6 +186,11 @@ class StageConfig:
     """A validation improves on the best only if it is lower by at least this fraction."""
     time_budget_s: float = 0.0
     """Stop the stage after the epoch that passes this many seconds (0 = no limit)."""
+    min_steps: int = 0
+    """Raise ``epochs`` (and ``val_every`` in proportion, so that early stopping judges the same number of
+    steps) until the stage makes at least this many optimiser steps, within ``time_budget_s``: a schedule in
+    epochs starves a small dataset (a user's tool with 8 load cases gets a fifteenth of the built-in dataset's
+    steps at the same epochs). 0 = epochs as given."""
     losses: LossWeights = field(default_factory=LossWeights)
     """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
 
@@ -258,11 +263,12 @@ class TrainConfig:
         nominal = StageConfig(epochs=2000, lr=1e-3, scenes_per_step=2, points_per_scene=3000, val_every=100,
                               patience=5, time_budget_s=900.0, losses=losses)
         deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
-                             patience=5, time_budget_s=2400.0, losses=losses)
+                             patience=5, time_budget_s=2400.0, losses=losses,
+                             min_steps=4500)  # the built-in dataset's 120 scenes at 150 epochs
         if quick:
             nominal = dataclasses.replace(nominal, epochs=150, val_every=50, points_per_scene=2000,
                                           time_budget_s=25.0)
-            deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500,
+            deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500, min_steps=0,
                                          time_budget_s=30.0)
         return cls(model=model, nominal=nominal, deform=deform,
                    validation=ValidationConfig(resolution=64 if quick else 128))
@@ -310,6 +316,18 @@ class TrainResult:
     config: TrainConfig
     warnings: tuple[str, ...] = ()
     """Problems found at the end of a stage (dead or constant contact features, by object)."""
+    notes: tuple[str, ...] = ()
+    """How the schedule was adapted to the data (epochs raised for a small dataset, :attr:`StageConfig.min_steps`)."""
+
+
+def effective_stage(st: StageConfig, scenes: int) -> StageConfig:
+    """``st`` with its epochs (and validation period) raised by a whole factor so that ``scenes`` scenes make
+    at least ``st.min_steps`` optimiser steps (:attr:`StageConfig.min_steps`); ``st`` itself when they do."""
+    per_epoch = max(1, math.ceil(scenes / st.scenes_per_step))
+    if st.min_steps <= 0 or st.epochs * per_epoch >= st.min_steps:
+        return st
+    factor = math.ceil(st.min_steps / (st.epochs * per_epoch))
+    return dataclasses.replace(st, epochs=st.epochs * factor, val_every=st.val_every * factor)
 
 
 # ---------------------------------------------------------------------------------------------- batches
@@ -698,18 +716,24 @@ def train(
         state = _state_from_json(meta["state"])
         resumed = (meta, tensors)
         final = STAGES[-1]
+        planned = effective_stage(config.stage(final), len(data.train)).epochs
         if (final in state.finished and state.stage == final and not state.stopped_early.get(final, False)
-                and config.stage(final).epochs > state.epochs_run.get(final, 0)):
+                and planned > state.epochs_run.get(final, 0)):
             state.finished.remove(final)  # a finished run asked for more epochs: continue its last stage
 
     nominal_nodes = [s.surface_nodes for s in data.nominal]
+    notes: list[str] = []
     for stage in STAGES:
         if stage in state.finished:
             continue
         if not data.train and stage == "deform":
             state.finished.append(stage)
             continue
-        st = config.stage(stage)
+        scenes = data.nominal if stage == "nominal" else data.train
+        st = effective_stage(config.stage(stage), len(scenes))
+        if st.epochs != config.stage(stage).epochs:
+            notes.append(f"stage {stage}: {len(scenes)} scenes, so {st.epochs} epochs instead of "
+                         f"{config.stage(stage).epochs} (at least {st.min_steps} optimiser steps)")
         optimizer = _make_optimizer(model, stage, config)
         best_state: dict[str, Tensor] | None = None
         if resumed is not None and state.stage == stage:
@@ -721,7 +745,6 @@ def train(
         else:
             state.stage, state.epoch, state.best, state.bad_validations, state.stage_seconds = (
                 stage, 0, math.inf, 0, 0.0)
-        scenes = data.nominal if stage == "nominal" else data.train
         object_trainable = stage == "nominal" or config.unfreeze_object
         model.train()
         stopped = False
@@ -799,7 +822,8 @@ def train(
                       "contact_activation='leaky_relu' or another seed)", UserWarning, stacklevel=2)
     return TrainResult(model=model, history=state.history, best_val_cd=dict(state.best_val_cd),
                        epochs_run=dict(state.epochs_run), seconds=dict(state.seconds),
-                       stopped_early=dict(state.stopped_early), config=config, warnings=tuple(problems))
+                       stopped_early=dict(state.stopped_early), config=config, warnings=tuple(problems),
+                       notes=tuple(notes))
 
 
 class _NoBar:

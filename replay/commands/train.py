@@ -63,6 +63,8 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
         cd_text = f"{cd:.3e}" if math.isfinite(cd) else "n/a"
         click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation CD "
                    f"{cd_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
+    for line in res.notes:
+        click.echo(f"  {line}")
     click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")
     for line in res.warnings:
         click.echo(f"  warning: {line}", err=True)

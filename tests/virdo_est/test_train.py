@@ -27,6 +27,7 @@ from virdo_est.train import (
     TrainConfig,
     TrainingData,
     ValidationConfig,
+    effective_stage,
     output_paths,
     train,
     training_data_from_dataset,
@@ -383,3 +384,21 @@ def test_validation_cd_oracle_on_spheres() -> None:
     # a field that is flat near 0 (an untrained model) is "not formed" even though it changes sign
     assert reconstruction_cd(lambda x: 1e-3 * (x.norm(dim=-1) - 0.5), truth, resolution=64, max_points=100,
                              rng=rng) == math.inf
+
+
+def test_a_small_dataset_gets_the_steps_of_a_large_one() -> None:
+    """The cpu profile's deformation stage in epochs would give a user's 8-scene tool 300 optimiser steps against
+    4500 for the built-in 120 scenes: ``min_steps`` raises the epochs by a whole factor (and the validation period
+    with them), and leaves a dataset that already makes the steps, or a stage without ``min_steps``, as it is."""
+    deform = TrainConfig.for_profile("cpu").deform
+    assert deform.min_steps == 4500
+    built_in = effective_stage(deform, 120)
+    assert built_in == deform
+    small = effective_stage(deform, 8)  # 2 steps an epoch
+    assert small.epochs * 2 >= deform.min_steps
+    assert small.epochs < deform.epochs * 16  # the smallest whole factor (15)
+    assert small.epochs // deform.epochs == small.val_every // deform.val_every == 15
+    assert small.patience == deform.patience
+    plain = dataclasses.replace(deform, min_steps=0)
+    assert effective_stage(plain, 8) == plain
+    assert TrainConfig.for_profile("cpu", quick=True).deform.min_steps == 0
