@@ -16,8 +16,9 @@ JSON report's ``flags``), the surface error (RMS distance of the estimated surfa
 ``/virdo_est/surface``, to the true deformed surface of the sidecar, mm), the same for the undeformed shape (the
 model's nominal shape, i.e. assuming no deformation; and the true nominal shape), the tip-deflection error against
 the true tip deflection (loaded frames; the estimate at the model vertex nearest the true tip, as replay's accuracy
-block does: its own figures are printed beside, as a check), the bend estimated at rest (mean estimated tip
-deflection over the unloaded frames), the real-time factor, and the wall time of ``dataset make`` and ``train``.
+block does: its own figures are printed beside, as a check), the same at each loaded frame's most deflected true
+vertex ("peak": for a tool with several ends, the loaded prong's end rather than the +x tip), the bend estimated at
+rest (mean estimated tip deflection over the unloaded frames), the real-time factor, and the wall time of ``dataset make`` and ``train``.
 
     python benchmarks/user_tools.py --out /tmp/ut            # the full run (the cpu profile's training budget)
     python benchmarks/user_tools.py --quick --out /tmp/ut    # --quick dataset and training: a smoke run
@@ -123,6 +124,7 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
         loaded = z["frame_loaded"]
         tip = int(z["tip_vertex"])
         tip_true = z["tip_deflection_m"]
+        defl_true = z["deflection_m"]
         frame_t = z["frame_time_ns"].astype(np.int64)
         ft_t0 = int(z["ft_time_ns"][0])
     # the tare's rest stretch in the truth's clock (its stop is given from the wrench stream's first sample)
@@ -136,6 +138,9 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
     bend_rest: list[float] = []
     flagged_after = 0
     nn: int | None = None
+    nn_all: np.ndarray | None = None
+    peak_err: list[float] = []
+    peak_ref: list[float] = []
     frames = 0
     for i, t in enumerate(log_t):
         rec = est.get(int(t))
@@ -150,9 +155,15 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
         if nn is None:
             nn = int(cKDTree(nom).query(nominal[tip])[1])
         e_tip = dxyz[nn]
+        if nn_all is None:
+            nn_all = cKDTree(nom).query(nominal)[1]
         if loaded[i]:
             tip_err.append(float(np.linalg.norm(e_tip - tip_true[i])))
             tip_ref.append(float(np.linalg.norm(tip_true[i])))
+            # the point that bends most (a tool with several ends: the loaded prong's, not the +x tip's)
+            peak = int(np.argmax(np.linalg.norm(defl_true[i], axis=1)))
+            peak_err.append(float(np.linalg.norm(dxyz[nn_all[peak]] - defl_true[i][peak])))
+            peak_ref.append(float(np.linalg.norm(defl_true[i][peak])))
         else:
             bend_rest.append(float(np.linalg.norm(e_tip)))
         if rec.get("flagged") and int(frame_t[i]) > rest_end_ns:
@@ -177,6 +188,9 @@ def figures(truth_path: Path, annotated: Path, report: dict[str, Any]) -> dict[s
         "tip_err_mm": tip_err_mm,
         "tip_true_mm": tip_ref_mm,
         "tip_err_pct": 100.0 * tip_err_mm / tip_ref_mm if tip_ref else nan,
+        "peak_err_mm": 1e3 * float(np.mean(peak_err)) if peak_err else nan,
+        "peak_true_mm": 1e3 * float(np.mean(peak_ref)) if peak_ref else nan,
+        "peak_err_pct": 100.0 * float(np.mean(peak_err)) / float(np.mean(peak_ref)) if peak_ref else nan,
         "bend_at_rest_mm": 1e3 * float(np.mean(bend_rest)) if bend_rest else nan,
         "realtime_factor": float(report["realtime_factor"]),
         "realtime_factor_after_start": float(report["realtime_factor_after_start"]),
@@ -255,6 +269,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
         ("tip err mm", "{:.2f}", "tip_err_mm"),
         ("true tip mm", "{:.2f}", "tip_true_mm"),
         ("tip err %", "{:.0f}", "tip_err_pct"),
+        ("true peak mm", "{:.2f}", "peak_true_mm"),
+        ("peak err %", "{:.0f}", "peak_err_pct"),
         ("bend at rest mm", "{:.2f}", "bend_at_rest_mm"),
         ("RTF", "{:.2f}", "realtime_factor"),
     ]

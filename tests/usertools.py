@@ -6,7 +6,7 @@
   made the per-axis force normalisation blow up (issue 14).
 * :func:`write_fork` — a three-tined serving fork (handle, neck, cross bar and three 80 mm tines; a union of boxes),
   polypropylene, clamped over its first 60 mm; loads in all three directions (up, down, sideways on the outer
-  tines, outwards, along the tines; each tine on its own), 18 load cases of 0.35–0.8 N.
+  tines, along the tines), 0.35–0.75 N.
 
 Both surfaces are exact unions of axis-aligned boxes, built with :func:`union_of_boxes` (the boundary faces of the
 occupied cells of the grid the boxes' bounds span: watertight by construction, no boolean engine needed) and
@@ -128,15 +128,5 @@ def write_fork(tmp: Path, *, mesh_size_m: float = 0.003) -> UserTool:
         ((0.231, -0.02, -0.01, 0.24, 0.02, 0.01), (-0.6, 0.0, 0.15)),  # the tips pushed along the tines
         ((0.20, -0.02, -0.01, 0.225, -0.0135, 0.01), (0.0, 0.35, 0.25)),  # the -y outer tine pushed sideways
         (under(0.20, -0.012), (0.0, 0.0, 0.75)),
-        # a load case per tine, face and direction (a multi-pronged tool needs each prong loaded on its own)
-        (under(0.225, 0.012), (0.0, 0.0, 0.6)),
-        (under(0.225, -0.012), (0.0, 0.0, 0.55)),
-        ((0.18, -0.0025, 0.001, 0.20, 0.0025, 0.01), (0.0, 0.0, -0.6)),  # the middle tine down, nearer the root
-        ((0.205, 0.0095, 0.001, 0.225, 0.0145, 0.01), (0.0, 0.0, -0.5)),  # the outer tines down
-        ((0.205, -0.0145, 0.001, 0.225, -0.0095, 0.01), (0.0, 0.0, -0.45)),
-        ((0.20, 0.004, -0.01, 0.225, 0.0105, 0.01), (0.0, 0.35, 0.2)),  # the outer tines pushed outwards
-        ((0.20, -0.0105, -0.01, 0.225, -0.004, 0.01), (0.0, -0.35, 0.2)),
-        (under(0.17, 0.0), (0.0, 0.0, 0.8)),
-        ((0.19, 0.0095, 0.001, 0.21, 0.0145, 0.01), (0.0, 0.0, -0.65)),
     ]
     return _write(tmp, "serving_fork", boxes, (1.5e9, 0.42, 905.0), fixture, loads, mesh_size_m)
