@@ -145,31 +145,35 @@ class IntrinsicsOverride:
 # ---------------------------------------------------------------------------------------------------------
 # distortion
 # ---------------------------------------------------------------------------------------------------------
+# OpenCV's plumb_bob / rational_polynomial model (k1 k2 p1 p2 k3 k4 k5 k6, the order of ``D``), on normalised
+# coordinates (camera matrix = identity). Only called for a camera with non-zero distortion: an undistorted camera
+# (the simulator's, D = 0) never reaches cv2, so its rays and projections are plain numpy.
 def distort_normalised(xy: ArrayLike, coefficients: ArrayLike) -> FloatArray:
-    """Apply plumb_bob / rational_polynomial distortion to normalised coordinates (N, 2) -> (N, 2)."""
-    p = np.asarray(xy, dtype=np.float64)
-    k1, k2, p1, p2, k3, k4, k5, k6 = np.asarray(coefficients, dtype=np.float64)
-    x, y = p[:, 0], p[:, 1]
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([xd, yd], axis=1)
+    """Apply plumb_bob / rational_polynomial distortion to normalised coordinates (N, 2) -> (N, 2)
+    (``cv2.projectPoints`` of the rays ``(x, y, 1)``; NaN rows stay NaN)."""
+    import cv2
+
+    p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    rays = np.concatenate([p, np.ones((len(p), 1))], axis=1).reshape(-1, 1, 3)
+    # projectPoints costs more per point than the closed form in numpy (20k points: 10.5 ms against 0.8 ms here)
+    # but less per call (8 points: 8.5 against 26 us); the run-time caller projects a crop box's 8 corners.
+    out, _ = cv2.projectPoints(rays, _ZERO3, _ZERO3, _EYE3, np.asarray(coefficients, dtype=np.float64))
+    return out.reshape(-1, 2)
 
 
 def undistort_normalised(xy_distorted: ArrayLike, coefficients: ArrayLike, *, iterations: int = 20) -> FloatArray:
-    """Invert :func:`distort_normalised` by fixed-point iteration (N, 2) -> (N, 2)."""
-    d = np.asarray(xy_distorted, dtype=np.float64)
-    k1, k2, p1, p2, k3, k4, k5, k6 = np.asarray(coefficients, dtype=np.float64)
-    x, y = d[:, 0].copy(), d[:, 1].copy()
-    for _ in range(iterations):
-        r2 = x * x + y * y
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        x = (d[:, 0] - dx) / radial
-        y = (d[:, 1] - dy) / radial
-    return np.stack([x, y], axis=1)
+    """Invert :func:`distort_normalised` (N, 2) -> (N, 2): ``cv2.undistortPoints`` with ``iterations`` fixed-point
+    steps (its default of 5 leaves an error at the corners of a strongly distorted image)."""
+    import cv2
+
+    d = np.ascontiguousarray(np.asarray(xy_distorted, dtype=np.float64).reshape(-1, 1, 2))
+    crit = (cv2.TERM_CRITERIA_COUNT, int(iterations), 0.0)
+    out = cv2.undistortPoints(d, _EYE3, np.asarray(coefficients, dtype=np.float64), criteria=crit)
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+_ZERO3 = np.zeros(3)
+_EYE3 = np.eye(3)
 
 
 @lru_cache(maxsize=8)

@@ -19,8 +19,6 @@ quaternions are (x, y, z, w). Example::
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -350,18 +348,10 @@ class CalibrationFile:
         return out
 
     def save(self, path: str | Path) -> Path:
-        """Write the file atomically (temp file in the same directory + ``os.replace``); returns the path."""
+        """Write the file atomically (:func:`virdo_est.files.atomic_write`: temp file in the same directory,
+        fsync, ``os.replace``); returns the path."""
         import tomli_w
 
-        p = Path(path)
-        text = tomli_w.dumps(self.to_dict())
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-            os.replace(tmp, p)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return p
+        from virdo_est.files import atomic_write
+
+        return atomic_write(path, tomli_w.dumps(self.to_dict()))

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ from typing import Any, Literal
 import numpy as np
 
 from virdo_est.errors import VirdoError
+from virdo_est.files import atomic_write
 
 __all__ = [
     "GridConfig",
@@ -342,8 +342,8 @@ def sample_surface(
     """``n`` points on ``mesh`` (normalised frame), (min(n, V), 3) or (n, 3) float32.
 
     ``mode="vertices"``: a random subset of ``n`` distinct vertices (all of them when there are fewer), as
-    the public notebook does; ``mode="area"``: ``n`` area-uniform samples (triangle by area, then uniform
-    barycentric).
+    the public notebook does; ``mode="area"``: ``n`` area-uniform samples (``trimesh.sample.sample_surface``:
+    triangle by area, then uniform barycentric), drawn from ``rng``.
     """
     if n < 1:
         raise MeshingError(f"sample_surface: n must be ≥ 1, got {n}")
@@ -355,53 +355,30 @@ def sample_surface(
             return mesh.vertices.copy()
         return mesh.vertices[np.sort(rng.choice(V, size=n, replace=False))]
     if mode == "area":
-        areas = mesh.triangle_areas()
-        total = areas.sum()
-        if not total > 0:
+        import trimesh
+
+        tm = trimesh.Trimesh(mesh.vertices.astype(np.float64), mesh.faces, process=False, validate=False)
+        if not tm.area > 0:
             raise MeshingError("sample_surface: the mesh has zero area")
-        tri = rng.choice(len(areas), size=n, p=areas / total)
-        u = rng.random((n, 2))
-        flip = u.sum(axis=1) > 1.0
-        u[flip] = 1.0 - u[flip]
-        v = mesh.vertices.astype(np.float64)
-        a, b, c = v[mesh.faces[tri, 0]], v[mesh.faces[tri, 1]], v[mesh.faces[tri, 2]]
-        return (a + u[:, :1] * (b - a) + u[:, 1:] * (c - a)).astype(np.float32)
+        pts, _ = trimesh.sample.sample_surface(tm, n, seed=rng)  # draws from ``rng`` itself
+        return np.asarray(pts, dtype=np.float32)
     raise MeshingError(f"sample_surface: unknown mode {mode!r} (expected 'vertices' or 'area')")
 
 
 def write_ply(path: str | os.PathLike[str], mesh: SurfaceMesh, *, comment: str = "") -> Path:
-    """Write ``mesh`` as a binary little-endian PLY, atomically (temp file in the same folder + rename).
+    """Write ``mesh`` as a binary little-endian PLY (trimesh's exporter: float32 x y z, uchar/int faces),
+    atomically (:func:`virdo_est.files.atomic_write`).
 
     The coordinates are written as they are (normalised frame unless converted with
     :meth:`SurfaceMesh.to_metres`); ``comment`` (one line) goes into the header to say which frame.
     """
-    p = Path(path)
-    if "\n" in comment:
-        raise MeshingError("write_ply: the comment must be one line")
-    header = ["ply", "format binary_little_endian 1.0"]
-    if comment:
-        header.append(f"comment {comment}")
-    header += [
-        f"element vertex {len(mesh.vertices)}",
-        "property float x",
-        "property float y",
-        "property float z",
-        f"element face {len(mesh.faces)}",
-        "property list uchar int vertex_indices",
-        "end_header",
-    ]
-    faces = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
-    faces["n"] = 3
-    faces["idx"] = mesh.faces
-    data = ("\n".join(header) + "\n").encode("ascii")
-    data += np.ascontiguousarray(mesh.vertices, dtype="<f4").tobytes() + faces.tobytes()
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    import trimesh
+
+    if "\n" in comment or "\r" in comment or not comment.isascii():
+        raise MeshingError(f"write_ply: the comment must be one line of ASCII, got {comment!r}")
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False, validate=False)
+    data = trimesh.exchange.ply.export_ply(tm, encoding="binary", vertex_normal=False, include_attributes=False)
+    if comment:  # trimesh's exporter takes no comment: one header line after the format line
+        fmt = b"format binary_little_endian 1.0\n"
+        data = data.replace(fmt, fmt + f"comment {comment}\n".encode("ascii"), 1)
+    return atomic_write(path, data)

@@ -802,23 +802,10 @@ def train(
                        stopped_early=dict(state.stopped_early), config=config, warnings=tuple(problems))
 
 
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
-
-    def set_postfix(self, **kwargs: str) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
 def _progress(enabled: bool, *, total: int, initial: int, desc: str) -> Any:
-    if not enabled:
-        return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, desc=desc, unit="epoch", dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, desc=desc, unit="epoch", dynamic_ncols=True, disable=not enabled)
 
 
 # ---------------------------------------------------------------------------------------------- outputs

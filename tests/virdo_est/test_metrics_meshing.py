@@ -149,6 +149,16 @@ def test_write_ply_roundtrip(tmp_path):
     np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-7)
     np.testing.assert_array_equal(back.faces, mesh.faces)
     assert list(tmp_path.joinpath("sub").iterdir()) == [path]  # no temp file left behind
+    # the writer is trimesh's: read it back with another library too, and find the comment in the header
+    import open3d as o3d
+
+    o3 = o3d.io.read_triangle_mesh(str(path))
+    np.testing.assert_allclose(np.asarray(o3.vertices), mesh.vertices, atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(o3.triangles), mesh.faces)
+    header = path.read_bytes().split(b"end_header\n", 1)[0].decode("ascii").splitlines()
+    assert header[:3] == ["ply", "format binary_little_endian 1.0", "comment frame normalised"]
+    with pytest.raises(meshing.MeshingError, match="one line"):
+        meshing.write_ply(tmp_path / "bad.ply", mesh, comment="two\nlines")
 
 
 @pytest.mark.parametrize(
