@@ -158,7 +158,7 @@ def distort_normalised(xy: ArrayLike, coefficients: ArrayLike) -> FloatArray:
     # projectPoints costs more per point than the closed form in numpy (20k points: 10.5 ms against 0.8 ms here)
     # but less per call (8 points: 8.5 against 26 us); the run-time caller projects a crop box's 8 corners.
     out, _ = cv2.projectPoints(rays, _ZERO3, _ZERO3, _EYE3, np.asarray(coefficients, dtype=np.float64))
-    return out.reshape(-1, 2)
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 def undistort_normalised(xy_distorted: ArrayLike, coefficients: ArrayLike, *, iterations: int = 20) -> FloatArray:

@@ -10,9 +10,9 @@ The notebook API (names are imported lazily, so ``import virdo_est`` stays cheap
 
 from __future__ import annotations
 
-import importlib
 import os
-from typing import Any
+
+import lazy_loader
 
 # torch and open3d each bring an OpenMP runtime whose idle threads spin for a while after every parallel region;
 # alternating the two per frame (crop, then solve) made the first torch call after each crop 10-40x slower here
@@ -22,33 +22,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 
-_LAZY: dict[str, str] = {
-    "load_model": "virdo_est.model.io",
-    "save_model": "virdo_est.model.io",
-    "VirdoModel": "virdo_est.model",
-    "ModelConfig": "virdo_est.model",
-    "load_dataset": "virdo_est.dataset",
-    "Estimator": "virdo_est.estimator",
-    "EstimatorConfig": "virdo_est.estimator",
-    "ShapeEstimate": "virdo_est.estimator",
-    "latent_prior_from_dataset": "virdo_est.estimator",
-}
-
-__all__ = [  # noqa: RUF022 (the lazy names, in the order above)
-    "__version__",
-    "load_model",
-    "save_model",
-    "VirdoModel",
-    "ModelConfig",
-    "load_dataset",
-    "Estimator",
-    "EstimatorConfig",
-    "ShapeEstimate",
-    "latent_prior_from_dataset",
-]
+# The public names are those of __init__.pyi (editors and type checkers read it), each imported on first use.
+__getattr__, _stub_dir, __all__ = lazy_loader.attach_stub(__name__, __file__)
+__all__ += ["__version__"]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'virdo_est' has no attribute {name!r}")
+def __dir__() -> list[str]:
+    return sorted(__all__)

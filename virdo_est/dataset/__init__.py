@@ -12,39 +12,7 @@ Names are imported lazily so ``import virdo_est.dataset`` stays cheap.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+import lazy_loader
 
-_LAZY: dict[str, str] = {
-    "Box": "virdo_est.dataset.tools",
-    "Material": "virdo_est.dataset.tools",
-    "MATERIALS": "virdo_est.dataset.tools",
-    "Tool": "virdo_est.dataset.tools",
-    "BUILTIN_TOOLS": "virdo_est.dataset.tools",
-    "build_tool": "virdo_est.dataset.tools",
-    "cantilever_strip": "virdo_est.dataset.tools",
-    "vertex_normals": "virdo_est.dataset.tools",
-    "MeshConfig": "virdo_est.dataset.mesh",
-    "TetMesh": "virdo_est.dataset.mesh",
-    "ElasticModel": "virdo_est.dataset.fem",
-    "Solution": "virdo_est.dataset.fem",
-    "Load": "virdo_est.dataset.fem",
-    "load_dataset": "virdo_est.dataset.store",
-    "Dataset": "virdo_est.dataset.store",
-    "ObjectEntry": "virdo_est.dataset.store",
-    "BCEntry": "virdo_est.dataset.store",
-    "make_dataset": "virdo_est.dataset.build",
-    "BuildConfig": "virdo_est.dataset.build",
-    "load_spec": "virdo_est.dataset.spec",
-    "ToolSpec": "virdo_est.dataset.spec",
-    "SdfConfig": "virdo_est.dataset.sdf",
-    "sample_sdf": "virdo_est.dataset.sdf",
-}
-
-__all__ = list(_LAZY)
-
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'virdo_est.dataset' has no attribute {name!r}")
+# The public names are those of __init__.pyi (editors and type checkers read it), each imported on first use.
+__getattr__, __dir__, __all__ = lazy_loader.attach_stub(__name__, __file__)
