@@ -155,15 +155,18 @@ def distort_normalised(xy: ArrayLike, coefficients: ArrayLike) -> FloatArray:
 
     p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     rays = np.concatenate([p, np.ones((len(p), 1))], axis=1).reshape(-1, 1, 3)
-    # projectPoints costs more per point than the closed form in numpy (20k points: 10.5 ms against 0.8 ms here)
-    # but less per call (8 points: 8.5 against 26 us); the run-time caller projects a crop box's 8 corners.
+    # Against the closed form in numpy it replaced (same values to 2e-16; AMD EPYC, one thread, both in one run):
+    # 8 points 12.5 against 30 us, 20k points 3.8 against 0.47 ms. The run-time caller projects a crop box's 8
+    # corners per frame.
     out, _ = cv2.projectPoints(rays, _ZERO3, _ZERO3, _EYE3, np.asarray(coefficients, dtype=np.float64))
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 def undistort_normalised(xy_distorted: ArrayLike, coefficients: ArrayLike, *, iterations: int = 20) -> FloatArray:
     """Invert :func:`distort_normalised` (N, 2) -> (N, 2): ``cv2.undistortPoints`` with ``iterations`` fixed-point
-    steps (its default of 5 leaves an error at the corners of a strongly distorted image)."""
+    steps (its default of 5 leaves an error at the corners of a strongly distorted image). The per-pixel rays of a
+    distorted camera come from here, once per camera (640x480: 94 ms, the numpy loop it replaced 89 ms; same rays
+    to 2e-16)."""
     import cv2
 
     d = np.ascontiguousarray(np.asarray(xy_distorted, dtype=np.float64).reshape(-1, 1, 2))

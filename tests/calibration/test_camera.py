@@ -137,3 +137,32 @@ def test_roi_of_points_covers_the_projection(intrinsics: Intrinsics) -> None:
     uv = project_points(P, intrinsics)
     assert np.all((uv[:, 0] >= roi.u0) & (uv[:, 0] < roi.u1) & (uv[:, 1] >= roi.v0) & (uv[:, 1] < roi.v1))
     assert roi_of_points(-P, intrinsics).empty  # all behind the camera
+
+
+@pytest.mark.parametrize(
+    "D",
+    [(*D_PLUMB, 0.0, 0.0, 0.0), (-0.3, 0.1, 0.001, -0.0015, -0.02, 0.01, 0.002, 0.001)],
+    ids=["plumb_bob", "rational_polynomial"],
+)
+def test_distortion_is_the_documented_model_and_undistortion_inverts_it(D: tuple[float, ...]) -> None:
+    """The (un)distortion is OpenCV's; here it is checked against the model's formula written out (OpenCV's
+    calib3d documentation), an implementation independent of the one under test, and for the inverse."""
+    from calibration.camera import distort_normalised, undistort_normalised
+
+    k1, k2, p1, p2, k3, k4, k5, k6 = D
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(-0.6, 0.6, size=(2000, 2))
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    expected = np.stack(
+        [x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y],
+        axis=1,
+    )
+    np.testing.assert_allclose(distort_normalised(xy, D), expected, rtol=0, atol=1e-12)  # float64 rounding only
+    # the inverse: back to the undistorted coordinates (20 fixed-point steps converge to ~1e-9 at |xy| <= 0.6)
+    np.testing.assert_allclose(undistort_normalised(expected, D), xy, rtol=0, atol=1e-7)
+    intr = Intrinsics(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0, D=D,
+                      distortion_model="rational_polynomial")
+    P = np.c_[xy, np.ones(len(xy))] * 0.8
+    np.testing.assert_allclose(project_points(P, intr), expected * 500.0 + [320.0, 240.0], rtol=0, atol=1e-9)
