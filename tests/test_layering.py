@@ -7,9 +7,10 @@ Checked two ways, because each sees what the other cannot:
 - statically, by import-linter over the contracts in pyproject.toml: every import statement counts, one inside a
   function (a lazy import) included, and so does a chain through other modules of the three packages — what an
   import-time look at ``sys.modules`` would miss until the function runs;
-- at run time, in fresh interpreters: what importing the modules pulls in through third-party packages, dynamic
-  ``importlib`` imports or a package's ``__init__`` (import-linter reads only our own sources), and what the real
-  writer process of a replay imports, unpickled frames included.
+- at run time, in fresh interpreters: what importing the modules (and the modules of ours they import lazily)
+  pulls in through third-party packages, dynamic ``importlib`` imports or a package's ``__init__`` run on the way
+  (import-linter reads only our own sources, and a package's ``__init__`` is no edge of its graph), and what the
+  real writer process of a replay imports, unpickled frames included.
 """
 
 from __future__ import annotations
@@ -94,11 +95,24 @@ def _top(modules: set[str], names: tuple[str, ...]) -> list[str]:
     return sorted(m for m in modules if m.split(".")[0] in names)
 
 
+def _first_party_imports(*modules: str) -> list[str]:
+    """The modules of the three packages that ``modules`` and their submodules import, lazily or not (not under
+    TYPE_CHECKING): importing them too runs the package ``__init__`` on their way, which the static graph omits
+    (``calibration.config -> virdo_est.files`` runs ``virdo_est/__init__.py``)."""
+    import grimp
+
+    graph = grimp.build_graph("virdo_est", "replay", "calibration", exclude_type_checking_imports=True, cache_dir=None)
+    inside = set(modules).union(*(graph.find_descendants(m) for m in modules if graph.find_children(m)))
+    return sorted({i for m in inside for i in graph.find_modules_directly_imported_by(m)} - inside)
+
+
 def test_importing_every_module_keeps_the_layers() -> None:
-    calibration = _imported_by("calibration")
+    extra = _first_party_imports("calibration")
+    assert "virdo_est.files" in extra  # CalibrationFile.save's lazy import
+    calibration = _imported_by("calibration", *extra)
     assert "calibration.crop" in calibration  # the walk did import the submodules
     assert _top(calibration, ("torch", *LOG_LIBRARIES)) == []
-    writer = _imported_by("replay.sinks", "replay.writeout")
+    writer = _imported_by("replay.sinks", "replay.writeout", *_first_party_imports("replay.sinks", "replay.writeout"))
     assert "replay.sinks.rerun_sink" in writer
     assert _top(writer, ("torch",)) == []
     virdo = _imported_by("virdo_est")
