@@ -11,6 +11,3 @@ from .model.io import load_model as load_model
 from .model.io import save_model as save_model
 
 __version__: str
-__all__: list[str]
-
-def __dir__() -> list[str]: ...

@@ -23,7 +23,3 @@ from .tools import Tool as Tool
 from .tools import build_tool as build_tool
 from .tools import cantilever_strip as cantilever_strip
 from .tools import vertex_normals as vertex_normals
-
-__all__: list[str]
-
-def __dir__() -> list[str]: ...
