@@ -18,7 +18,8 @@ model's nominal shape, i.e. assuming no deformation; and the true nominal shape)
 the true tip deflection (loaded frames; the estimate at the model vertex nearest the true tip, as replay's accuracy
 block does: its own figures are printed beside, as a check), the same at each loaded frame's most deflected true
 vertex ("peak": for a tool with several ends, the loaded prong's end rather than the +x tip), the bend estimated at
-rest (mean estimated tip deflection over the unloaded frames), the real-time factor, and the wall time of ``dataset make`` and ``train``.
+rest (mean estimated tip deflection over the unloaded frames), the real-time factor, and the wall time of
+``dataset make`` and ``train``.
 
     python benchmarks/user_tools.py --out /tmp/ut            # the full run (the cpu profile's training budget)
     python benchmarks/user_tools.py --quick --out /tmp/ut    # --quick dataset and training: a smoke run
