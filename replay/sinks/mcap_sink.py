@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import contextlib
 import os
-import shutil
-import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Self
+from typing import IO, Any, Self, cast
 
 import numpy as np
 from rosbags.interfaces import MessageDefinitionFormat
@@ -43,7 +41,16 @@ from rosbags.typesys.store import Typestore
 
 from replay.errors import LogReadError, ReplayError
 from replay.sinks import FrameOutput, deflection_colors
-from replay.sinks.mcap_copy import ChunkCopyWriter, plan_chunk_copy
+from replay.sinks.logwriter import (
+    ChunkCopyLogWriter,
+    ChunkCopySource,
+    LogWriter,
+    McapLogWriter,
+    WriterFormat,
+    open_log_writer,
+    ros1_type_name,
+)
+from replay.sinks.mcap_copy import plan_chunk_copy
 from replay.sinks.rosmsg import build_message, header_dict, time_dict, typestore
 from replay.sources import detect_format
 from replay.sources.base import one_line, wrap_errors
@@ -143,10 +150,6 @@ class _Wire:
         return b"".join(self.parts)
 
 
-def _ros1_name(typename: str) -> str:
-    return typename.replace("/msg/", "/")
-
-
 class _Encoder:
     """Serialises one :class:`FrameOutput` into the estimate topics' messages."""
 
@@ -171,7 +174,7 @@ class _Encoder:
         return text, md5
 
     def schema_name(self, typename: str) -> str:
-        return typename if self.ros_version == 2 else _ros1_name(typename)
+        return typename if self.ros_version == 2 else ros1_type_name(typename)
 
     def _ser(self, typename: str, data: dict[str, Any]) -> bytes:
         msg = build_message(self.ts, typename, data)
@@ -373,8 +376,6 @@ class McapAnnotator:
         parent = self.output_path.parent
         if not parent.is_dir():
             raise ReplayError(f"{self.output_path}: the output directory {parent} does not exist")
-        self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{self.output_path.name}.", suffix=".partial", dir=parent))
-        self._tmp = self._tmpdir / self.output_path.name
         try:
             self._start()
         except BaseException:
@@ -394,18 +395,17 @@ class McapAnnotator:
             return
         try:
             self._copy_until(None)
-            self._finish()
-            os.replace(self._tmp, self.output_path)
+            self._writer.close()  # the finished log renamed onto the output path
         finally:
             self._abort()
 
     def _abort(self) -> None:
-        for closer in ("_close_input", "_close_output"):
+        """Close the input and drop an unfinished output (nothing appears at the output path)."""
+        for closer in ("_close_input", "_abort_output"):
             fn = getattr(self, closer, None)
             if fn is not None:
                 with contextlib.suppress(Exception):
                     fn()
-        shutil.rmtree(getattr(self, "_tmpdir", ""), ignore_errors=True)
 
     # ------------------------------------------------------------------ input
     def _start(self) -> None:
@@ -434,10 +434,7 @@ class McapAnnotator:
             raise ReplayError(
                 f"{self.input_path}: already has topic {clash[0]}; choose another topic prefix for the estimates"
             )
-        if self.output_format == "ros1-bag":
-            self._open_bag_output()
-        else:
-            self._open_mcap_output(ros_version)
+        self._open_output()
         self._pending: tuple[Any, int, int, int, bytes] | None = None
 
     def _open_mcap_input(self) -> None:
@@ -469,6 +466,9 @@ class McapAnnotator:
                 )
 
         self._messages = messages()
+        # an input message's output channel: the input's channel, registered (with its schema) on first use when
+        # the input has no summary to register them all up front
+        self._connection_of: Callable[[Any], int] = lambda key: self._mcap_channel(key[1], key[0])
 
     def _open_rosbags_input(self) -> None:
         self._plan = None
@@ -484,139 +484,100 @@ class McapAnnotator:
                 yield conn, int(t_ns), int(t_ns), 0, bytes(data)
 
         self._messages = messages()
+        self._connection_of = lambda conn: self._conns[(id(conn.owner), conn.id)]
 
     def _next_input(self) -> tuple[Any, int, int, int, bytes] | None:
         with wrap_errors(self.input_path, "cannot read messages"):
             return next(self._messages, None)
 
     # ------------------------------------------------------------------ output
-    def _open_mcap_output(self, ros_version: int) -> None:
-        from mcap.writer import CompressionType, Writer
-
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        self._fout: IO[bytes] = self._tmp.open("wb")
-        self._close_output = self._fout.close
-        fallback = "ros2" if ros_version == 2 else "ros1"
-        profile = self._profile if self._mcap_path is not None else fallback
-        self._schema_ids: dict[Any, int] = {}
-        self._channel_ids: dict[Any, int] = {}
-        self._writer: Any
-        if self._plan is not None:  # the input's schemas and channels keep their ids: the copied chunks use them
-            self._writer = ChunkCopyWriter(self._fout, self._fin, self._plan, compression=self.compression,
-                                           path=str(self._mcap_path))
-            self._writer.start(profile=profile, library="virdo-est")
-        else:
-            self._writer = Writer(self._fout, compression=comp[self.compression])
-            self._writer.start(profile=profile, library="virdo-est")
-            if self._mcap_path is not None and self._summary is not None:
+    def _open_output(self) -> None:
+        """The output's writer (:func:`~replay.sinks.logwriter.open_log_writer`, by ``output_format``), with the
+        input's connections and then the estimate topics."""
+        mcap_input = self._mcap_path is not None
+        copy = ChunkCopySource(self._fin, self._plan, str(self._mcap_path)) if self._plan is not None else None
+        self._writer: LogWriter = open_log_writer(
+            self.output_path,
+            cast(WriterFormat, self.output_format),
+            compression=self.compression,
+            profile=self._profile if mcap_input else None,
+            library="virdo-est",
+            chunk_copy=copy,
+        )
+        self._abort_output = self._writer.abort
+        self._copier = self._writer if isinstance(self._writer, ChunkCopyLogWriter) else None
+        self._conns: dict[Any, int] = {}  # input channel / connection -> output connection
+        self._schema_ids: dict[int, int] = {}
+        if mcap_input:
+            w = self._mcap_writer()
+            if self._copier is None and self._summary is not None:
+                # the input's schemas and channels in id order (a chunk copy's writer holds them already)
                 for sid in sorted(self._summary.schemas):
                     self._mcap_schema(self._summary.schemas[sid])
                 for cid in sorted(self._summary.channels):
                     self._mcap_channel(self._summary.channels[cid])
-            elif self._mcap_path is None:
-                for conn in self._anyreader.connections:
-                    self._conn_channel(conn, ros_version)
-        if self._mcap_path is not None:
             for m in self._metadata:
-                self._writer.add_metadata(m.name, dict(m.metadata))
+                w.add_metadata(m.name, dict(m.metadata))
             for a in self._attachments:
-                self._writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        self._est_channels: dict[str, int] = {}
-        enc = "cdr" if ros_version == 2 else "ros1"
-        sch_enc = "ros2msg" if ros_version == 2 else "ros1msg"
-        for topic, typename in self._enc.topics.items():
-            text, md5 = self._enc.msgdef(typename)
-            sid = self._writer.register_schema(self._enc.schema_name(typename), sch_enc, text.encode())
-            meta = {} if ros_version == 2 else {"md5sum": md5}
-            self._est_channels[topic] = self._writer.register_channel(topic, enc, sid, meta)
+                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        else:
+            for conn in self._anyreader.connections:
+                self._conns[(id(conn.owner), conn.id)] = self._rosbags_connection(conn)
+        self._est_channels = {
+            topic: self._writer.add_connection(topic, typename, typestore=self._enc.ts)
+            for topic, typename in self._enc.topics.items()
+        }
+
+    def _mcap_writer(self) -> McapLogWriter:
+        w = self._writer
+        assert isinstance(w, McapLogWriter)  # an MCAP input gives an MCAP output
+        return w
 
     def _mcap_schema(self, schema: Any) -> int:
         if schema.id not in self._schema_ids:
-            self._schema_ids[schema.id] = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+            self._schema_ids[schema.id] = self._mcap_writer().add_schema(schema.name, schema.encoding, schema.data)
         return self._schema_ids[schema.id]
 
     def _mcap_channel(self, channel: Any, schema: Any = None) -> int:
-        if channel.id not in self._channel_ids:
+        if channel.id not in self._conns:
             sid = 0
             if channel.schema_id:
                 if channel.schema_id in self._schema_ids:
                     sid = self._schema_ids[channel.schema_id]
                 elif schema is not None:
                     sid = self._mcap_schema(schema)
-            self._channel_ids[channel.id] = self._writer.register_channel(
+            self._conns[channel.id] = self._mcap_writer().add_channel(
                 channel.topic, channel.message_encoding, sid, dict(channel.metadata)
             )
-        return self._channel_ids[channel.id]
+        return self._conns[channel.id]
 
-    def _conn_channel(self, conn: Any, ros_version: int) -> int:
-        key = (id(conn.owner), conn.id)
-        if key in self._channel_ids:
-            return self._channel_ids[key]
+    def _rosbags_connection(self, conn: Any) -> int:
+        """A rosbags connection on the output: its definition (generated from the reader's typestore when the input
+        has none), hash and ROS 1 header fields."""
         fmt = conn.msgdef.format
-        text = conn.msgdef.data
-        if ros_version == 2:
-            if fmt == MessageDefinitionFormat.IDL:
-                sch_enc = "ros2idl"
-            else:
-                sch_enc = "ros2msg"
-                if fmt == MessageDefinitionFormat.NONE or not text:
-                    text = self._anyreader.typestore.generate_msgdef(conn.msgtype, ros_version=2)[0]
-            name, enc, meta = conn.msgtype, "cdr", {}
-        else:
-            sch_enc, name, enc = "ros1msg", _ros1_name(conn.msgtype), "ros1"
-            meta = {"md5sum": conn.digest}
-            ext = conn.ext
-            if getattr(ext, "callerid", None):
-                meta["callerid"] = str(ext.callerid)
-            if getattr(ext, "latching", None) is not None:
-                meta["latching"] = str(int(ext.latching))
-        sid = self._writer.register_schema(name, sch_enc, text.encode())
-        self._channel_ids[key] = self._writer.register_channel(conn.topic, enc, sid, meta)
-        return self._channel_ids[key]
-
-    def _open_bag_output(self) -> None:
-        from rosbags.rosbag1 import Writer as Writer1
-
-        self._bag = Writer1(self._tmp)
-        if self.compression != "none":
-            self._bag.set_compression(Writer1.CompressionFormat.LZ4)
-        self._bag.open()
-        self._close_output = self._bag.close
-        self._bag_conns: dict[Any, Any] = {}
-        for conn in self._anyreader.connections:
-            ext = conn.ext
-            self._bag_conns[(id(conn.owner), conn.id)] = self._bag.add_connection(
-                conn.topic,
-                conn.msgtype,
-                msgdef=conn.msgdef.data,
-                md5sum=conn.digest,
-                callerid=getattr(ext, "callerid", None),
-                latching=getattr(ext, "latching", None),
-            )
-        self._est_bag_conns = {
-            topic: self._bag.add_connection(topic, typename, typestore=self._enc.ts)
-            for topic, typename in self._enc.topics.items()
-        }
+        ext = conn.ext
+        return self._writer.add_connection(
+            conn.topic,
+            conn.msgtype,
+            typestore=self._anyreader.typestore,
+            msgdef=None if fmt == MessageDefinitionFormat.NONE else conn.msgdef.data,
+            idl=fmt == MessageDefinitionFormat.IDL,
+            md5sum=conn.digest,
+            callerid=getattr(ext, "callerid", None),
+            latching=getattr(ext, "latching", None),
+        )
 
     def _write_copy(self, item: tuple[Any, int, int, int, bytes]) -> None:
         key, log_time, publish_time, sequence, data = item
-        if self.output_format == "ros1-bag":
-            self._bag.write(self._bag_conns[(id(key.owner), key.id)], log_time, data)
-        elif self._mcap_path is not None:
-            schema, channel = key
-            cid = self._mcap_channel(channel, schema)
-            self._writer.add_message(cid, log_time, data, publish_time, sequence)
-        else:
-            cid = self._conn_channel(key, self._enc.ros_version)
-            self._writer.add_message(cid, log_time, data, publish_time, sequence)
+        self._writer.write(self._connection_of(key), log_time, data, publish_time_ns=publish_time, sequence=sequence)
         self.copied += 1
 
     def _copy_until(self, log_time_ns: int | None) -> None:
-        if self._plan is not None:
+        if self._copier is not None:
             with wrap_errors(self._mcap_path or self.input_path, "cannot copy chunks"):
-                self._writer.copy_until(log_time_ns)
-            self.copied = self._writer.copied_messages
-            self.chunks_copied = self._writer.copied_chunks
+                self._copier.copy_until(log_time_ns)
+            self.copied = self._copier.copied_messages
+            self.chunks_copied = self._copier.copied_chunks
             return
         while True:
             item = self._pending if self._pending is not None else self._next_input()
@@ -627,16 +588,6 @@ class McapAnnotator:
                 self._pending = item
                 return
             self._write_copy(item)
-
-    def _finish(self) -> None:
-        if self.output_format == "ros1-bag":
-            self._bag.close()
-            self._close_output = lambda: None
-        else:
-            self._writer.finish()
-            self._fout.flush()
-            os.fsync(self._fout.fileno())
-            self._fout.close()
 
     # ------------------------------------------------------------------ estimates
     def write(self, out: FrameOutput) -> None:
@@ -655,10 +606,7 @@ class McapAnnotator:
         except (KeyError, ValueError, TypeError) as exc:
             raise ReplayError(f"FrameOutput {out.index}: cannot encode the estimate: {one_line(exc)}") from exc
         for topic, data in msgs:
-            if self.output_format == "ros1-bag":
-                self._bag.write(self._est_bag_conns[topic], out.log_time_ns, data)
-            else:
-                self._writer.add_message(self._est_channels[topic], out.log_time_ns, data, out.log_time_ns, 0)
+            self._writer.write(self._est_channels[topic], out.log_time_ns, data, publish_time_ns=out.log_time_ns)
         self.estimates += 1
 
 
