@@ -156,3 +156,50 @@ def interpolate_transforms(a: RigidTransform, b: RigidTransform, alpha: float) -
 def stack_matrices(transforms: Sequence[RigidTransform]) -> FloatArray:
     """(N, 4, 4) float64 matrices of a sequence of transforms."""
     return np.stack([t.matrix for t in transforms]) if transforms else np.zeros((0, 4, 4))
+
+
+# 4×4 matrices ---------------------------------------------------------------------------------------------
+# For code that composes homogeneous matrices directly (the simulator's rig): exact matrix products, with no
+# round trip through a quaternion (so a chain of them gives the same bits as the hand-written products).
+
+
+def rotation_about(axis: str, angle_deg: float) -> FloatArray:
+    """(3, 3) float64 rotation by ``angle_deg`` degrees (right-handed) about the frame's ``x``, ``y`` or ``z`` axis."""
+    c, s = np.cos(np.deg2rad(angle_deg)), np.sin(np.deg2rad(angle_deg))
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=np.float64)
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=np.float64)
+    if axis == "z":
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float64)
+    raise CalibrationError(f"rotation axis must be 'x', 'y' or 'z', got {axis!r}")
+
+
+def pose_matrix(rotation: ArrayLike, translation: ArrayLike) -> FloatArray:
+    """(4, 4) float64 ``T_a_b`` from its rotation (3, 3) and translation (3,) in metres."""
+    R = np.asarray(rotation, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise CalibrationError(f"rotation: expected a (3, 3) matrix, got shape {R.shape}")
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = _vec3(translation, name="translation")
+    return T
+
+
+def invert_pose(T: ArrayLike) -> FloatArray:
+    """``T_b_a`` (4, 4) of a rigid ``T_a_b`` (4, 4): ``[Rᵀ, −Rᵀ t]``."""
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape != (4, 4):
+        raise CalibrationError(f"transform matrix: expected shape (4, 4), got {M.shape}")
+    R = M[:3, :3]
+    return pose_matrix(R.T, -R.T @ M[:3, 3])
+
+
+def transform_points(T: ArrayLike, points: ArrayLike) -> FloatArray:
+    """Points (N, 3) of frame ``b`` in frame ``a`` by the (4, 4) ``T_a_b``: ``p @ Rᵀ + t``; float64, metres."""
+    M = np.asarray(T, dtype=np.float64)
+    P = np.asarray(points, dtype=np.float64)
+    if M.shape != (4, 4) or P.ndim != 2 or P.shape[1] != 3:
+        raise CalibrationError(f"transform_points: expected T (4, 4) and points (N, 3), got {M.shape} and {P.shape}")
+    out: FloatArray = P @ M[:3, :3].T + M[:3, 3]
+    return out

@@ -430,3 +430,21 @@ def test_cli_simulate(tmp_path: Path) -> None:
     bad = runner.invoke(main, ["simulate", str(tmp_path / "b"), "--topic", "nope=/x"])
     assert bad.exit_code == 1
     assert "ROLE=NAME" in bad.output
+
+
+def test_read_truth_checks_the_format(tmp_path: Path, sessions: dict[str, SessionInfo]) -> None:
+    from replay.simulate import read_truth
+
+    info = sessions["mcap"]
+    arrays = read_truth(info.truth_path)
+    with np.load(info.truth_path, allow_pickle=False) as z:
+        assert list(arrays) == z.files
+        np.testing.assert_array_equal(arrays["vertices_m"], z["vertices_m"])
+    other = tmp_path / "other.npz"
+    np.savez(other, format=np.array("something-else"), version=np.array(1))
+    with pytest.raises(SimulationError, match=r"other\.npz: not a virdo-est-session-truth version 1 sidecar"):
+        read_truth(other)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(SimulationError, match=r"junk\.npz: not a readable truth sidecar"):
+        read_truth(junk)
