@@ -199,8 +199,9 @@ class McapLogWriter(_AtomicWriter):
         from mcap.writer import CompressionType, Writer
 
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        kw = {} if self.chunk_size is None else {"chunk_size": self.chunk_size}
-        return Writer(fh, compression=comp[self.compression], **kw)
+        if self.chunk_size is None:
+            return Writer(fh, compression=comp[self.compression])
+        return Writer(fh, compression=comp[self.compression], chunk_size=self.chunk_size)
 
     def _finish(self) -> None:
         self._w.finish()
