@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -32,7 +31,7 @@ import rerun as rr
 
 from replay.errors import ReplayError
 from replay.sinks import FrameOutput, deflection_colors
-from virdo_est.files import default_file_mode
+from virdo_est.files import atomic_path
 
 MAX_ARROWS = 2000
 
@@ -63,9 +62,8 @@ class RerunSink:
         parent = self.path.parent
         if not parent.is_dir():
             raise ReplayError(f"{self.path}: the output directory {parent} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".partial", dir=parent)
-        os.close(fd)
-        self._tmp = Path(tmp)
+        self._stack = contextlib.ExitStack()
+        self._tmp = self._stack.enter_context(atomic_path(self.path))  # renamed onto the path when all went well
         try:
             rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id, send_properties=False)
             rec.set_log_time_enabled(False)
@@ -78,8 +76,8 @@ class RerunSink:
             ):
                 rec.log(path, rr.SeriesLines(names=names), static=True)
             self._rec = rec
-        except BaseException:
-            self._tmp.unlink(missing_ok=True)
+        except BaseException as exc:
+            self._stack.__exit__(type(exc), exc, exc.__traceback__)
             raise
         self._faces: np.ndarray | None = None
         self._K: np.ndarray | None = None
@@ -96,12 +94,10 @@ class RerunSink:
         try:
             self._rec.flush()
             self._rec.disconnect()
-            if exc_type is None:
-                os.chmod(self._tmp, default_file_mode())  # mkstemp made it 0600
-                os.replace(self._tmp, self.path)
-        finally:
-            with contextlib.suppress(OSError):
-                self._tmp.unlink(missing_ok=True)
+        except BaseException as err:
+            self._stack.__exit__(type(err), err, err.__traceback__)
+            raise
+        self._stack.__exit__(exc_type, exc, tb)  # the recording renamed onto the path, or removed after an error
 
     def write(self, out: FrameOutput) -> None:
         """Log one frame (see the module docstring for the entities)."""

@@ -38,10 +38,9 @@ and mesh statistics; ``bcs`` entries carry ``object``, ``bc``, ``split`` ("train
 
 from __future__ import annotations
 
-import contextlib
+import io
 import json
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +51,7 @@ from numpy.typing import NDArray
 
 from virdo_est.dataset.tools import Material
 from virdo_est.errors import DatasetError
+from virdo_est.files import atomic_write
 
 FORMAT = "virdo-est-dataset"
 VERSION = 1
@@ -86,32 +86,16 @@ def bc_filename(bc: int) -> str:
 
 
 def write_npz_atomic(path: Path, arrays: dict[str, NDArray[Any]], *, compress: bool = True) -> None:
-    """Write ``arrays`` to ``path`` via a temporary file in the same directory and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    """Write ``arrays`` to ``path`` atomically (:func:`virdo_est.files.atomic_write`: a temporary file in the same
+    directory, then ``os.replace``)."""
+    buf = io.BytesIO()
+    (np.savez_compressed if compress else np.savez)(buf, **arrays)  # type: ignore[arg-type]
+    atomic_write(path, buf.getvalue())
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` as indented JSON via a temporary file in the same directory and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` as indented JSON atomically (:func:`virdo_est.files.atomic_write`)."""
+    atomic_write(path, json.dumps(data, indent=1) + "\n")
 
 
 def read_npz(path: Path, required: tuple[str, ...] = ()) -> dict[str, NDArray[Any]]:
