@@ -7,10 +7,9 @@ Runs the CLI of the checkout this script is in (``PYTHONPATH`` = the repository 
 * ``replay --mcap`` of the MCAP session (annotated ``mcap-ros2``) and of the ROS 1 bag twice (``.bag``: the ROS 1
   bag route; ``.mcap``: the ``ros1``-profile MCAP), 40 frames each (``--max-frames``).
 
-Every log and annotated log is digested as its bytes (a rosbag2 folder: each file, by name). The truth sidecar
-``.npz`` is a zip whose member headers hold the time of writing (numpy's ``savez`` stamps the current time), so its
-bytes differ from run to run; its digest is over its arrays instead (name, dtype, shape and bytes of each, in
-order), which is what a reader of the sidecar gets.
+Every log, truth sidecar and annotated log is digested as its bytes (a rosbag2 folder: each file, by name, with its
+``metadata.yaml``); nothing in them depends on the time of writing (numpy's ``savez`` stamps its zip members
+1980-01-01), so two runs of the same code give the same digests.
 
     PYTHONPATH=$PWD python benchmarks/identity.py            # print the digests
     PYTHONPATH=$PWD python benchmarks/identity.py --check    # compare them with EXPECTED below (exit 1 if not)
@@ -28,24 +27,23 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 
 EXPECTED: dict[str, str] = {
     "simulate mcap: log": "bb146ea09b3564016c0a49ca9dc503738ab356db6a3fcbf759e3c052d68734a5",
-    "simulate mcap: truth arrays": "835998eca221a82aabd2727efc7bb7834be6ace45a09dbfe3a8eb5b492626a96",
+    "simulate mcap: truth": "571c730bdf372dbd2c373a70dca598c56126d27773c5788c1714039e3f1991c3",
     "simulate ros1: log": "dddcfc9026859ed94be956405248558cd324ab39bcd036f42fb90c6966644e41",
-    "simulate ros1: truth arrays": "835998eca221a82aabd2727efc7bb7834be6ace45a09dbfe3a8eb5b492626a96",
+    "simulate ros1: truth": "571c730bdf372dbd2c373a70dca598c56126d27773c5788c1714039e3f1991c3",
     "simulate ros2: log": "a862610c7c6dae10d647b79961b763ca8425105b09a0befe8c56bd43467eb654",
-    "simulate ros2: truth arrays": "835998eca221a82aabd2727efc7bb7834be6ace45a09dbfe3a8eb5b492626a96",
+    "simulate ros2: truth": "571c730bdf372dbd2c373a70dca598c56126d27773c5788c1714039e3f1991c3",
     "simulate user tool: log": "54cb768fc2e4eeb0ef88a189c6915a95c7be0c36dd8f8c1ac9598484a78b65f3",
-    "simulate user tool: truth arrays": "f6f18092672d18def898b5503f756187e0cc11978c4cd8806ed8d53e3c705a01",
+    "simulate user tool: truth": "69595a09772cf14ba9fa4fb33c30eac66619d4068ab79b7038c074107de31fe7",
     "replay mcap -> annotated mcap-ros2": "72f6566155be8c0191a2e2546821faf4b3266390858e711ff0a87eede2ff78c4",
     "replay ros1 -> annotated ros1 bag": "40c6e35c5ae4c60bd0c8c1dc157b32defec6cb6d1ad19bf2ee179099b880f2f0",
     "replay ros1 -> annotated mcap-ros1": "39661ace6ea2a65333bcfbb4dcfcdec98d5070d66512b5c696add8701c02ac0c",
 }
-"""The digests of the code at main e7e90ef (before issue 18's log-writer and simulate split), this machine."""
+"""The digests of the code at main e7e90ef (before issue 18's log-writer and simulate split), two runs alike, on this
+machine (AMD, 2 cores; rendering and the estimator run on the CPU, so another CPU may give other digests)."""
 
 
 def _file_digest(path: Path) -> str:
@@ -57,16 +55,6 @@ def _file_digest(path: Path) -> str:
                 h.update(hashlib.sha256(p.read_bytes()).digest())
         return h.hexdigest()
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _npz_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with np.load(path, allow_pickle=False) as z:
-        for name in z.files:
-            a = z[name]
-            h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()
 
 
 def _cli(*args: str) -> None:
@@ -85,7 +73,7 @@ def digests(work: Path) -> dict[str, str]:
         _cli("simulate", str(log), "--format", fmt, *sim)
         out[f"simulate {fmt}: log"] = _file_digest(log)
         stem = log.with_suffix("") if log.suffix else log
-        out[f"simulate {fmt}: truth arrays"] = _npz_digest(stem.with_name(stem.name + ".truth.npz"))
+        out[f"simulate {fmt}: truth"] = _file_digest(stem.with_name(stem.name + ".truth.npz"))
 
     sys.path.insert(0, str(ROOT))
     from tests.usertools import write_blade
@@ -94,7 +82,7 @@ def digests(work: Path) -> dict[str, str]:
     log = work / "blade.mcap"
     _cli("simulate", str(log), "--mesh", str(tool.mesh), "--spec", str(tool.spec), "--frames", "40", "--seed", "7")
     out["simulate user tool: log"] = _file_digest(log)
-    out["simulate user tool: truth arrays"] = _npz_digest(work / "blade.truth.npz")
+    out["simulate user tool: truth"] = _file_digest(work / "blade.truth.npz")
 
     rep = ("--max-frames", "40", "--quiet", "--threads", "1")
     for src, dst, key in (
