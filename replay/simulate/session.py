@@ -63,9 +63,11 @@ def _jitter(rng: np.random.Generator, t: npt.NDArray[np.int64], jitter_ms: float
     return np.sort(t + np.rint(j).astype(np.int64))
 
 
-def _atomic_target(out: Path, overwrite: bool) -> None:
+def _atomic_target(out: Path, overwrite: bool, *, folder: bool = False) -> None:
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise SimulationError(f"output {out} already exists (pass overwrite / --overwrite to replace it)")
+    if out.is_dir() and not folder:  # --overwrite replaces a file, never a folder that happens to have its name
+        raise SimulationError(f"output {out} is a folder: remove it or choose another output name")
     if not out.parent.is_dir():
         raise SimulationError(f"output folder {out.parent} does not exist")
 
@@ -624,7 +626,7 @@ def simulate_session(
     timings = {"mesh": 0.0, "fem": 0.0, "render": 0.0, "noise": 0.0, "write": 0.0}
     log_path = _log_path(Path(out), cfg.format)
     truth_path = truth_path_for(log_path)
-    _atomic_target(log_path, cfg.overwrite)
+    _atomic_target(log_path, cfg.overwrite, folder=cfg.format == "ros2")  # rosbag2: a folder
     _atomic_target(truth_path, cfg.overwrite)
 
     tool, solver, load = _tool_and_load(cfg, timings)

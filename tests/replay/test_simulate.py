@@ -346,6 +346,10 @@ def test_bad_input_is_a_one_line_error(tmp_path: Path, sessions: dict[str, Sessi
     with pytest.raises(SimulationError, match="does not exist"):
         simulate_session(tmp_path / "no" / "x", config=_cfg())
     assert list(tmp_path.iterdir()) == []  # nothing half-written
+    (tmp_path / "taken.bag").mkdir()  # --overwrite replaces a log file, not a folder of the log's name
+    with pytest.raises(SimulationError, match="is a folder"):
+        simulate_session(tmp_path / "taken.bag", config=_cfg(format="ros1", overwrite=True))
+    assert [p.name for p in tmp_path.iterdir()] == ["taken.bag"]
 
 
 def test_ft_calibration_prelude_turns_the_wrist_unloaded(tmp_path: Path) -> None:
