@@ -16,6 +16,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_train_shapes import analytic_data, heldout_sdf_error
 
 import virdo_est.train as train_mod
+import virdo_est.training.loop as loop_mod
+import virdo_est.training.losses as losses_mod
 from virdo_est.errors import ConfigError, DatasetError, ModelFileError
 from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, PointNetConfig, VirdoModel
 from virdo_est.model.io import load_model
@@ -116,13 +118,13 @@ def test_leaky_contact_features_cannot_die(data: TrainingData) -> None:
 
 
 def test_broken_loss_fails_the_smoke_training(data: TrainingData, monkeypatch: pytest.MonkeyPatch) -> None:
-    good = train_mod.sdf_terms
+    good = losses_mod.sdf_terms
 
     def broken(s: torch.Tensor, grad: torch.Tensor | None, **kw: object) -> dict[str, torch.Tensor]:
         kw["gt"] = -kw["gt"]  # type: ignore[operator]  # inside and outside swapped
         return good(s, grad, **kw)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(train_mod, "sdf_terms", broken)
+    monkeypatch.setattr(losses_mod, "sdf_terms", broken)
     result = train(data, config=smoke_config(), progress=False)
     near, surface = heldout_sdf_error(result.model, data)
     assert not (near < NEAR_TOL and surface < SURFACE_TOL), (near, surface)
@@ -195,7 +197,7 @@ def test_early_stop_on_validation_cd(data: TrainingData, monkeypatch: pytest.Mon
         seen.append({k: v.clone() for k, v in model.state_dict().items()})
         return next(cds)
 
-    monkeypatch.setattr(train_mod, "validate", fake_validate)
+    monkeypatch.setattr(loop_mod, "validate", fake_validate)
     cfg = _tiny(50)
     cfg = dataclasses.replace(cfg, nominal=dataclasses.replace(cfg.nominal, val_every=1, patience=3),
                               deform=dataclasses.replace(cfg.deform, epochs=1))
@@ -337,7 +339,7 @@ def test_stage2_freezes_object_module_unless_asked(data: TrainingData, unfreeze:
     cfg = dataclasses.replace(_tiny(2), unfreeze_object=unfreeze, object_lr=1e-2)
     cfg = dataclasses.replace(cfg, nominal=dataclasses.replace(cfg.nominal, val_every=2))
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train_mod, "validate", spy)
+        mp.setattr(loop_mod, "validate", spy)
         res = train(_small_data(data), config=cfg, progress=False)
     after = res.model.state_dict()
     end_of_stage1 = snapshots["nominal"]

@@ -12,7 +12,7 @@ from click.testing import CliRunner
 sys.path.insert(0, str(Path(__file__).parent))
 from test_train_shapes import analytic_data
 
-import virdo_est.train as train_mod
+import virdo_est.training.outputs as outputs_mod
 from replay.cli import main
 from virdo_est.model.io import load_model, read_model_metadata
 
@@ -21,7 +21,7 @@ from virdo_est.model.io import load_model, read_model_metadata
 def fake_dataset(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
     data = analytic_data(3)
     small = type(data)(objects=data.objects, nominal=data.nominal, train=data.train[::4], val=data.val[:1])
-    monkeypatch.setattr(train_mod, "training_data_from_dataset", lambda path: small)
+    monkeypatch.setattr(outputs_mod, "training_data_from_dataset", lambda path: small)
     root = tmp_path / "ds"
     root.mkdir()
     return root

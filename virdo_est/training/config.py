@@ -1,0 +1,152 @@
+"""The training configuration: a stage's schedule and loss weights (:class:`StageConfig`), the validation
+metric's settings (:class:`ValidationConfig`), the whole run (:class:`TrainConfig`, with the shipped
+profiles) and the adaptation of a schedule to a small dataset (:func:`effective_stage`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from virdo_est.model.config import ModelConfig, _build
+from virdo_est.model.losses import LossWeights
+
+STAGES: tuple[str, ...] = ("nominal", "deform")
+CPU_SDF_WEIGHT = 3e4
+"""On-surface weight of the shipped CPU schedules (equal to the off-surface weight k_inter). The public 6e6
+(200× k_inter) drives short schedules into the trivial s ≈ 0 minimum. Measured, 300–600 Adam steps at lr
+1e-3: analytic sphere/box (H = 32, 96) off-surface L1 stays 0.20 at 6e6, reaches 0.015–0.025 at 1e5; the
+built-in tools (cpu profile, quick dataset, whose off-surface samples are mostly near the surface) stay at
+the s ≈ 0 minimum even at 1e5 (off L1 0.048 after 400 steps) and learn at 3e4 (0.010 after 300 steps,
+83 % of inside points predicted inside)."""
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """Schedule and losses of one training stage."""
+
+    epochs: int = 100
+    """Maximum number of epochs (one epoch = every scene of the stage once)."""
+    lr: float = 1e-4
+    """Adam learning rate of the trained networks."""
+    scenes_per_step: int = 4
+    """Scenes per optimiser step (a batch of scenes; the last batch of an epoch may be smaller)."""
+    points_per_scene: int = 4000
+    """Query points drawn per scene and step (with replacement only if the scene has fewer); 0 = all."""
+    val_every: int = 10
+    """Validate (Chamfer distance of the reconstruction) every this many epochs, and after the last."""
+    patience: int = 0
+    """Stop after this many validations without improvement of the best CD (0 = never stop early)."""
+    min_improvement: float = 0.01
+    """A validation improves on the best only if it is lower by at least this fraction."""
+    time_budget_s: float = 0.0
+    """Stop the stage after the epoch that passes this many seconds (0 = no limit)."""
+    min_steps: int = 0
+    """Raise ``epochs`` (and ``val_every`` in proportion, so that early stopping judges the same number of
+    steps) until the stage makes at least this many optimiser steps, within ``time_budget_s``: a schedule in
+    epochs starves a small dataset (a user's tool with 8 load cases gets a fifteenth of the built-in dataset's
+    steps at the same epochs). 0 = epochs as given."""
+    losses: LossWeights = field(default_factory=LossWeights)
+    """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """The validation metric: bidirectional mean-squared CD (normalised units²) between the marching-cubes
+    vertices of the predicted SDF on a ``resolution``³ grid over [−1, 1]³ and the true surface nodes."""
+
+    resolution: int = 128
+    """Grid points per axis (evaluated narrow-band; the built-in tools are ~0.02–0.08 thick, normalised)."""
+    max_scenes: int = 6
+    """At most this many validation scenes (spread evenly over the list)."""
+    max_points: int = 4000
+    """Subsample both clouds to at most this many points (seeded)."""
+
+
+def _nominal_stage() -> StageConfig:
+    return StageConfig(epochs=10000, lr=1e-4, scenes_per_step=6, points_per_scene=0, val_every=500,
+                       patience=3)
+
+
+def _deform_stage() -> StageConfig:
+    return StageConfig(epochs=4000, lr=5e-5, scenes_per_step=1, points_per_scene=0, val_every=500, patience=3)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The whole training run. Defaults are the public code's schedule (``TrainConfig.for_profile`` gives
+    the CPU schedules this project ships)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    """Network sizes (``ModelConfig.profile``)."""
+    nominal: StageConfig = field(default_factory=_nominal_stage)
+    """Stage 1: O and α on the nominal shapes."""
+    deform: StageConfig = field(default_factory=_deform_stage)
+    """Stage 2: F and Ψ_d with O and α frozen."""
+    unfreeze_object: bool = False
+    """Also fine-tune α and Ψ_o in stage 2 (the paper's "end-to-end"; the public code keeps them frozen)."""
+    object_lr: float = 1e-5
+    """Adam learning rate of α and Ψ_o when ``unfreeze_object``."""
+    seed: int = 300
+    """Seed of the network init and of all sampling (the public code's 300)."""
+    checkpoint_every: int = 25
+    """Write the resumable checkpoint every this many epochs (and at the end of each stage)."""
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    """The validation CD used for early stopping."""
+    unloaded_scenes: int = 0
+    """Per object, this many unloaded scenes added to stage 2 (u = 0, the nominal shape's SDF as the deformed
+    one, the contact set of one of the object's training BCs: zero load deforms nothing, wherever the
+    contact): the paper head's only way to learn zero at zero load. The linear head needs none."""
+
+    @classmethod
+    def for_profile(cls, profile: str = "cpu", *, quick: bool = False, head: str | None = None) -> TrainConfig:
+        """The shipped schedules.
+
+        ``cpu``: the cpu network profile; Adam lr 1e-3 (stage 1) / 5e-4 (stage 2) — the public 1e-4 / 5e-5
+        are far too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`; stage 1 takes 2 scenes ×
+        3000 points per step (many small steps fit the nominal shapes faster than few large ones), stage 2
+        4 scenes × 3000 points; each stage is capped in wall time (15 + 40 min) so 6 objects × 20 BCs train
+        in ≤ 60 min on 2 cores. ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
+        ``quick``: ~1 minute in all (smoke runs).
+        """
+        model = ModelConfig.profile(profile)
+        if head is not None:
+            model = dataclasses.replace(model, deform_head=head)
+        if profile == "paper" and not quick:
+            return cls(model=model)
+        losses = LossWeights(sdf=CPU_SDF_WEIGHT)
+        nominal = StageConfig(epochs=2000, lr=1e-3, scenes_per_step=2, points_per_scene=3000, val_every=100,
+                              patience=5, time_budget_s=900.0, losses=losses)
+        deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
+                             patience=5, time_budget_s=2400.0, losses=losses,
+                             min_steps=4500)  # the built-in dataset's 120 scenes at 150 epochs
+        if quick:
+            nominal = dataclasses.replace(nominal, epochs=150, val_every=50, points_per_scene=2000,
+                                          time_budget_s=25.0)
+            deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500, min_steps=0,
+                                         time_budget_s=30.0)
+        return cls(model=model, nominal=nominal, deform=deform,
+                   validation=ValidationConfig(resolution=64 if quick else 128))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; ConfigError naming a bad key."""
+        return _build(cls, data, "train")
+
+    def stage(self, name: str) -> StageConfig:
+        return self.nominal if name == "nominal" else self.deform
+
+
+def effective_stage(st: StageConfig, scenes: int) -> StageConfig:
+    """``st`` with its epochs (and validation period) raised by a whole factor so that ``scenes`` scenes make
+    at least ``st.min_steps`` optimiser steps (:attr:`StageConfig.min_steps`); ``st`` itself when they do."""
+    per_epoch = max(1, math.ceil(scenes / st.scenes_per_step))
+    if st.min_steps <= 0 or st.epochs * per_epoch >= st.min_steps:
+        return st
+    factor = math.ceil(st.min_steps / (st.epochs * per_epoch))
+    return dataclasses.replace(st, epochs=st.epochs * factor, val_every=st.val_every * factor)

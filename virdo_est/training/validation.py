@@ -1,0 +1,101 @@
+"""The validation metric of early stopping: the Chamfer distance of the marching-cubes reconstruction
+(:func:`reconstruction_cd`) averaged over a stage's validation scenes (:func:`validate`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from virdo_est.model.hyper import HypoParams
+from virdo_est.model.virdo import VirdoModel
+from virdo_est.training.config import STAGES, TrainConfig
+from virdo_est.training.data import Scene, TrainingData, _spread
+
+MAX_NEAR_FRACTION = 0.3
+
+
+def reconstruction_cd(
+    sdf_fn: Callable[[Tensor], Tensor], truth: np.ndarray, *, resolution: int, max_points: int,
+    rng: np.random.Generator, inside_points: np.ndarray | None = None,
+) -> float:
+    """Bidirectional mean-squared CD (normalised units²) between the marching-cubes vertices of ``sdf_fn``
+    on a ``resolution``³ grid over [−1, 1]³ and ``truth`` (S, 3); ``inf`` when the zero level set is empty.
+
+    sdf_fn maps points (1, N, 3) → SDF (1, N). The grid is evaluated coarse-to-fine near the surface
+    (:func:`virdo_est.meshing.reconstruct`), so thin tools (a few hundredths thick in normalised units) get
+    the fine resolution they need at a fraction of R³ evaluations. ``inside_points`` (K, 3), points known
+    to be inside the true shape: if the SDF is positive at all of them the shape has not formed yet and
+    ``inf`` is returned without meshing. Likewise when more than :data:`MAX_NEAR_FRACTION` of a 33³ grid
+    lies within one coarse cell diagonal of the zero level (an untrained SDF is near 0 everywhere, which
+    would make the narrow band refine the whole grid; a distance-like field of a tool has a few %).
+    """
+    from virdo_est.meshing import GridConfig, reconstruct
+
+    def numpy_sdf(points: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return sdf_fn(torch.from_numpy(np.ascontiguousarray(points, np.float32))[None])[0].numpy()
+
+    if inside_points is not None and len(inside_points) and not (numpy_sdf(inside_points) < 0).any():
+        return math.inf
+    axis = np.linspace(-1.0, 1.0, 33, dtype=np.float32)
+    coarse = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+    near = float(np.mean(np.abs(numpy_sdf(coarse)) < 2.0 * np.sqrt(3.0) / 32))
+    if near > MAX_NEAR_FRACTION:
+        return math.inf
+    mesh, _ = reconstruct(numpy_sdf, GridConfig(resolution=resolution))
+    verts = mesh.vertices.astype(np.float64)
+    if len(verts) == 0:
+        return math.inf
+    if len(verts) > max_points:
+        verts = verts[rng.choice(len(verts), size=max_points, replace=False)]
+    gt = truth if len(truth) <= max_points else truth[rng.choice(len(truth), size=max_points, replace=False)]
+    d1, _ = cKDTree(gt).query(verts)
+    d2, _ = cKDTree(verts).query(gt)
+    return float(np.mean(d1**2) + np.mean(d2**2))
+
+
+def _inside(scene: Scene) -> np.ndarray:
+    return scene.query_points[scene.query_sdf < 0]
+
+
+def _nominal_fn(model: VirdoModel, theta_o: HypoParams, x: Tensor) -> Tensor:
+    return model.sdf_nominal(x, theta_o)
+
+
+def _deformed_fn(model: VirdoModel, theta_o: HypoParams, theta_d: HypoParams, x: Tensor) -> Tensor:
+    return model.sdf_deformed(x, theta_o, theta_d)
+
+
+def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainConfig, epoch: int) -> float:
+    """Mean validation CD of the stage's validation scenes (nominal shapes / held-out BCs, else train BCs)."""
+    vc = config.validation
+    rng = np.random.default_rng([config.seed, 7, STAGES.index(stage), epoch])
+    model.eval()
+    cds = []
+    if stage == "nominal":
+        for scene in _spread(data.nominal, vc.max_scenes):
+            with torch.no_grad():
+                theta_o = model.object_params([scene.object_index])
+            fn = functools.partial(_nominal_fn, model, theta_o)
+            cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
+                                         max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
+    else:
+        for scene in _spread(data.val or data.train, vc.max_scenes):
+            obj = [scene.object_index]
+            with torch.no_grad():
+                theta_o = model.object_params(obj)
+                c = model.contact_feature(torch.from_numpy(np.asarray(scene.contact_points))[None])
+                u = torch.from_numpy(np.asarray(scene.reaction_N, np.float32))[None]
+                theta_d = model.deform_params(model.force_code(c, u), obj, u)
+            fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
+            cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
+                                         max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
+    model.train()
+    return float(np.mean(cds)) if cds else math.nan
