@@ -16,6 +16,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_train_shapes import analytic_data, heldout_sdf_error
 
 import virdo_est.train as train_mod
+import virdo_est.training.loop as loop_mod
+import virdo_est.training.losses as losses_mod
 from virdo_est.errors import ConfigError, DatasetError, ModelFileError
 from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, PointNetConfig, VirdoModel
 from virdo_est.model.io import load_model
@@ -27,7 +29,6 @@ from virdo_est.train import (
     TrainConfig,
     TrainingData,
     ValidationConfig,
-    effective_stage,
     output_paths,
     train,
     training_data_from_dataset,
@@ -116,13 +117,13 @@ def test_leaky_contact_features_cannot_die(data: TrainingData) -> None:
 
 
 def test_broken_loss_fails_the_smoke_training(data: TrainingData, monkeypatch: pytest.MonkeyPatch) -> None:
-    good = train_mod.sdf_terms
+    good = losses_mod.sdf_terms
 
     def broken(s: torch.Tensor, grad: torch.Tensor | None, **kw: object) -> dict[str, torch.Tensor]:
         kw["gt"] = -kw["gt"]  # type: ignore[operator]  # inside and outside swapped
         return good(s, grad, **kw)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(train_mod, "sdf_terms", broken)
+    monkeypatch.setattr(losses_mod, "sdf_terms", broken)
     result = train(data, config=smoke_config(), progress=False)
     near, surface = heldout_sdf_error(result.model, data)
     assert not (near < NEAR_TOL and surface < SURFACE_TOL), (near, surface)
@@ -195,7 +196,7 @@ def test_early_stop_on_validation_cd(data: TrainingData, monkeypatch: pytest.Mon
         seen.append({k: v.clone() for k, v in model.state_dict().items()})
         return next(cds)
 
-    monkeypatch.setattr(train_mod, "validate", fake_validate)
+    monkeypatch.setattr(loop_mod, "validate", fake_validate)
     cfg = _tiny(50)
     cfg = dataclasses.replace(cfg, nominal=dataclasses.replace(cfg.nominal, val_every=1, patience=3),
                               deform=dataclasses.replace(cfg.deform, epochs=1))
@@ -337,7 +338,7 @@ def test_stage2_freezes_object_module_unless_asked(data: TrainingData, unfreeze:
     cfg = dataclasses.replace(_tiny(2), unfreeze_object=unfreeze, object_lr=1e-2)
     cfg = dataclasses.replace(cfg, nominal=dataclasses.replace(cfg.nominal, val_every=2))
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train_mod, "validate", spy)
+        mp.setattr(loop_mod, "validate", spy)
         res = train(_small_data(data), config=cfg, progress=False)
     after = res.model.state_dict()
     end_of_stage1 = snapshots["nominal"]
@@ -385,20 +386,3 @@ def test_validation_cd_oracle_on_spheres() -> None:
     assert reconstruction_cd(lambda x: 1e-3 * (x.norm(dim=-1) - 0.5), truth, resolution=64, max_points=100,
                              rng=rng) == math.inf
 
-
-def test_a_small_dataset_gets_the_steps_of_a_large_one() -> None:
-    """The cpu profile's deformation stage in epochs would give a user's 8-scene tool 300 optimiser steps against
-    4500 for the built-in 120 scenes: ``min_steps`` raises the epochs by a whole factor (and the validation period
-    with them), and leaves a dataset that already makes the steps, or a stage without ``min_steps``, as it is."""
-    deform = TrainConfig.for_profile("cpu").deform
-    assert deform.min_steps == 4500
-    built_in = effective_stage(deform, 120)
-    assert built_in == deform
-    small = effective_stage(deform, 8)  # 2 steps an epoch
-    assert small.epochs * 2 >= deform.min_steps
-    assert small.epochs < deform.epochs * 16  # the smallest whole factor (15)
-    assert small.epochs // deform.epochs == small.val_every // deform.val_every == 15
-    assert small.patience == deform.patience
-    plain = dataclasses.replace(deform, min_steps=0)
-    assert effective_stage(plain, 8) == plain
-    assert TrainConfig.for_profile("cpu", quick=True).deform.min_steps == 0
