@@ -40,7 +40,6 @@ The notebook example (the README's; it runs as a test)::
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -52,21 +51,22 @@ import torch
 from torch import Tensor
 
 from virdo_est.errors import ConfigError, VirdoError
-from virdo_est.filter import FilterConfig, FilterStatus, LatentFilter
+from virdo_est.filter import FilterConfig, LatentFilter
 from virdo_est.infer import (
     AdamConfig,
     AdamSolver,
     GaussNewtonSolver,
     HyperAffine,
     LatentPrior,
+    LatentSolver,
     LevenbergMarquardtSolver,
     LMConfig,
     SolveResult,
-    SolveStatus,
     VirdoLatentProblem,
 )
 from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
 from virdo_est.model.hyper import hypo_forward, hypo_forward_tangent
+from virdo_est.records import EstimateStatus, FilterStatus, ForceSource, ShapeEstimate, without_shape
 
 __all__ = [
     "EstimateStatus",
@@ -388,87 +388,8 @@ class EstimatorConfig:
 
 
 # ----------------------------------------------------------------------------------------------- records
-
-
-class EstimateStatus(enum.Enum):
-    """The outcome of one frame."""
-
-    OK = "ok"
-    """Solved and fused (or solved, with the filter off)."""
-    NO_POINTS = "no_points"
-    """Too few usable points: the shape is the filter's prediction (or the last estimate)."""
-    SOLVER_FAILED = "solver_failed"
-    """The solve failed (non-finite, diverged): the shape is the prediction."""
-    GATED = "gated"
-    """The solve disagreed with the prediction beyond the gate: not fused, the shape is the prediction."""
-    RESET = "reset"
-    """The filter re-initialised on this frame's solve (track lost, or recovery after a divergence)."""
-    NO_ESTIMATE = "no_estimate"
-    """No estimate exists yet (the first frames failed): the shape is the nominal one."""
-    SHAPE_NOT_CONVERGED = "shape_not_converged"
-    """The latent is fine but the inverse deformation did not converge on every vertex within its iteration
-    caps: the shape is the previous frame's (or the nominal one)."""
-    OUT_OF_ENVELOPE = "out_of_envelope"
-    """The solved code is outside the training codes' envelope (``GuardConfig.envelope_sigma``): not fused,
-    the shape is the filter's prediction."""
-    POOR_FIT = "poor_fit"
-    """Too few of the frame's points fit the model's surface (``GuardConfig.min_inlier_fraction``): not
-    fused, the shape is the filter's prediction."""
-    FORCE_OUT_OF_RANGE = "force_out_of_range"
-    """The force is outside the training reactions (``GuardConfig.force_range_factor``): not solved, the shape
-    is the filter's prediction under the last in-range force."""
-
-
-@dataclass(frozen=True)
-class ShapeEstimate:
-    """One frame's estimate (see ``docs/interfaces.md``).
-
-    Arrays: ``latent`` (k,) and ``latent_cov`` (k, k) float64 — the estimate of c used for the shape (the
-    filter's posterior, or the smoother's) and its covariance; ``force_N`` (3,) float64 newtons, object frame
-    (the fixture's reaction, as used); ``vertices_m`` (V, 3) float64 metres, object frame — the deformed mesh
-    (the model's nominal mesh mapped through ``deformed_positions``); ``faces`` (F, 3) int32;
-    ``deflection_m`` (V, 3) float64 metres, object frame (deformed − nominal); ``tip_deflection_m`` (3,);
-    ``max_deflection_m`` — the largest vertex deflection norm. ``residual`` — mean |s| over the frame's
-    points at ``latent`` (normalised SDF units; × scale_m for metres); ``iterations`` — solver iterations.
-    """
-
-    t_ns: int
-    status: EstimateStatus
-    flagged: bool
-    reason: str
-    latent: np.ndarray
-    latent_cov: np.ndarray
-    force_N: np.ndarray  # noqa: N815 (the interface's name)
-    vertices_m: np.ndarray
-    faces: np.ndarray
-    deflection_m: np.ndarray
-    tip_deflection_m: np.ndarray
-    max_deflection_m: float
-    residual: float
-    iterations: int
-    measurement: np.ndarray | None = None
-    """The solver's own estimate of c this frame (k,), before the filter; None when there was no solve."""
-    measurement_cov: np.ndarray | None = None
-    """Its Laplace covariance (k, k)."""
-    solve_status: SolveStatus | None = None
-    filter_status: FilterStatus | None = None
-    force_source: Literal["measured", "held", "estimated", "none"] = "measured"
-    """Where ``force_N`` came from."""
-    num_points: int = 0
-    """Points used by the solve (after filtering and subsampling)."""
-    solve_time_s: float = 0.0
-    """Wall time of the latent solve alone."""
-    smoothed: bool = False
-    """True for the estimates :meth:`Estimator.smooth` returns."""
-    shape_converged: bool = True
-    shape_iterations: int = 0
-    """Newton iterations of the inverse deformation for this frame's mesh (the chord iterations plus those of
-    the float64 fall-back): with ``iterations``, the frame's work, bounded by the config's caps."""
-    envelope_distance: float = float("nan")
-    """Distance of the solve's code from the training codes' mean in their (floored) stds; NaN without a solve
-    or without training-code statistics."""
-    inlier_fraction: float = float("nan")
-    """Fraction of the solve's points within the robust loss's threshold at its code; NaN without a solve."""
+# ShapeEstimate, EstimateStatus and the solve / filter statuses live in virdo_est.records (no torch); imported
+# above and re-exported here.
 
 
 @dataclass(frozen=True)
@@ -484,11 +405,35 @@ class EstimatorFrame:
 
 
 @dataclass
+class _FrameWork:
+    """One frame on its way through :meth:`Estimator.step`: what each step found, for the next ones."""
+
+    t_ns: int
+    x: np.ndarray  # (n, 3) normalised, the solver's subsample
+    free: np.ndarray | None  # free-space samples
+    force: np.ndarray | None  # the force the shape uses (N); None: to be estimated, or none in range yet
+    source: ForceSource
+    res: SolveResult | None = None  # the solve's result (None: no solve, or it raised)
+    prob: VirdoLatentProblem | None = None
+    solve_time: float = 0.0
+    why: str = ""  # why there is no usable solve
+    guard: tuple[EstimateStatus, str] | None = None  # a frame not to be fused: why
+    nominal: bool = False  # a force out of range and none in range before: the nominal shape
+    ok: bool = False  # the solve is fused
+    envelope_distance: float = float("nan")
+    inlier_fraction: float = float("nan")
+    fstatus: FilterStatus | None = None
+    nis: float = float("nan")
+    c: np.ndarray | None = None  # the code the shape uses, and its covariance
+    cov: np.ndarray | None = None
+
+
+@dataclass
 class _FrameRecord:
     t_ns: int
     points: np.ndarray  # (n, 3) normalised, the solver's subsample
     force: np.ndarray | None  # the force the frame's shape uses (N)
-    force_source: Literal["measured", "held", "estimated", "none"]
+    force_source: ForceSource
     estimate: ShapeEstimate
 
 
@@ -577,12 +522,12 @@ class Estimator:
         self.force_range_factor = float(factor)
         """The force-range factor in use (``GuardConfig.force_range_factor``, or the model's default)."""
         if s.method == "adam":
-            self._solver: AdamSolver | LevenbergMarquardtSolver = AdamSolver(s.adam)
+            self._solver: LatentSolver = AdamSolver(s.adam)
         elif s.method == "gauss_newton":
             self._solver = GaussNewtonSolver(lm)
         else:
             self._solver = LevenbergMarquardtSolver(lm)
-        self._warm_solver: AdamSolver | LevenbergMarquardtSolver = self._solver
+        self._warm_solver: LatentSolver = self._solver
         if s.method != "adam" and s.warm_max_iterations is not None:
             warm_lm = replace(lm, max_iterations=min(s.warm_max_iterations, lm.max_iterations))
             self._warm_solver = (GaussNewtonSolver if s.method == "gauss_newton" else LevenbergMarquardtSolver)(warm_lm)
@@ -645,7 +590,7 @@ class Estimator:
 
     def _force(
         self, force_N: Any, index: int
-    ) -> tuple[np.ndarray | None, Literal["measured", "held", "estimated", "none"]]:
+    ) -> tuple[np.ndarray | None, ForceSource]:
         u = None
         if force_N is not None:
             try:
@@ -678,7 +623,7 @@ class Estimator:
         if ws in ("filter", "previous") and self._last_c is not None:
             self._warm = True
             return self._last_c.copy()
-        if isinstance(self._solver, AdamSolver):
+        if not self._solver.cold_from_prior:  # Adam: its own seeded draw
             return None
         return self._prior_c.mean.copy()
 
@@ -695,7 +640,7 @@ class Estimator:
         ema = self._residual_ema
         if s.reanchor_residual_ratio is not None and ema is not None and res.ok:
             due = due or res.residual > s.reanchor_residual_ratio * ema
-        if not due or isinstance(self._solver, AdamSolver):
+        if not due or not self._solver.cold_from_prior:
             return res
         self._since_cold = 0
         cold = self._solver.solve(prob, init=prior.mean.copy())
@@ -837,7 +782,7 @@ class Estimator:
 
     def _make(
         self, *, t_ns: int, status: EstimateStatus, reason: str, c: np.ndarray | None, cov: np.ndarray | None,
-        force: np.ndarray | None, force_source: Literal["measured", "held", "estimated", "none"],
+        force: np.ndarray | None, force_source: ForceSource,
         residual: float, iterations: int, res: SolveResult | None, fstatus: FilterStatus | None,
         num_points: int, solve_time_s: float, smoothed: bool = False,
     ) -> ShapeEstimate:
@@ -890,143 +835,180 @@ class Estimator:
         gives its force); t_ns int nanoseconds (sets the filter's time step); camera_origin_m (3,) metres,
         object frame, for free-space samples (optional). Never raises for bad *data*; raises
         :class:`EstimatorError` for a malformed call (wrong shapes, a non-integer time).
+
+        The frame goes through named steps, each filling its part of a :class:`_FrameWork`: measure (the points,
+        free-space samples, the force) → solve (the latent solve, none for too few points or a force out of
+        range) → guard (the envelope and fit checks; the force a rejected frame's shape uses) → fuse (the latent
+        filter) → classify (the status and its reason, once) → shape (residual, mesh, history).
         """
+        w = self._measure(points_m, force_N, t_ns, camera_origin_m)
+        self._solve(w)
+        self._guard(w)
+        self._fuse(w)
+        status, reason = self._classify(w)
+        return self._shape(w, status, reason)
+
+    def _measure(self, points_m: Any, force_N: Any, t_ns: Any, camera_origin_m: Any) -> _FrameWork:
+        """The frame's checked inputs: its solver points, free-space samples and force (measured, held, or to be
+        estimated)."""
         index = len(self._records)
         if isinstance(t_ns, bool) or not isinstance(t_ns, int | np.integer):
             raise EstimatorError(f"frame {index}: t_ns must be an int of nanoseconds, got {t_ns!r}")
-        t_ns = int(t_ns)
         x = self._prepare_points(points_m, index)
         free = self._free_points(x, camera_origin_m, index)
         force, source = self._force(force_N, index)
+        return _FrameWork(t_ns=int(t_ns), x=x, free=free, force=force, source=source)
+
+    def _solve(self, w: _FrameWork) -> None:
+        """The latent solve (jointly with the force where it is to be estimated), warm-started and re-anchored as
+        ``SolverConfig`` says; none for too few points or a force outside the training range. Sets ``w.res``,
+        ``w.prob``, ``w.why`` (why there is no usable solve) and ``w.guard`` (a force out of range)."""
         k = self.k
-        res: SolveResult | None = None
-        prob: VirdoLatentProblem | None = None
-        solve_time = 0.0
-        reason = ""
-        guard: tuple[EstimateStatus, str] | None = None  # a frame not to be fused: why
-        dist = inliers = float("nan")
-        force_issue = self.force_range_issue(force)
-        if len(x) < self.config.points.min_points:
-            reason = f"{len(x)} usable points (< {self.config.points.min_points})"
-        elif force_issue:  # D at a force it never saw is meaningless: no solve
-            guard = (EstimateStatus.FORCE_OUT_OF_RANGE, force_issue)
+        force_issue = self.force_range_issue(w.force)
+        if len(w.x) < self.config.points.min_points:
+            w.why = f"{len(w.x)} usable points (< {self.config.points.min_points})"
+            return
+        if force_issue:  # D at a force it never saw is meaningless: no solve
+            w.guard = (EstimateStatus.FORCE_OUT_OF_RANGE, force_issue)
+            return
+        init = self._init(w.t_ns)
+        estimate_force = w.force is None
+        if estimate_force:
+            u0 = self._last_force if self._last_force is not None else self.model.u_mean.double().numpy()
+            std = self.config.force.estimate_prior_std_N
+            mean = np.r_[self._prior_c.mean, u0]
+            prec = np.zeros((k + 3, k + 3))
+            prec[:k, :k] = self._prior_c.precision
+            prec[k:, k:] = np.eye(3) / std**2
+            prior = LatentPrior(mean, prec)
+            init = None if init is None else np.r_[init, u0]
         else:
-            init = self._init(t_ns)
-            estimate_force = force is None
-            if estimate_force:
-                u0 = self._last_force if self._last_force is not None else self.model.u_mean.double().numpy()
-                std = self.config.force.estimate_prior_std_N
-                mean = np.r_[self._prior_c.mean, u0]
-                prec = np.zeros((k + 3, k + 3))
-                prec[:k, :k] = self._prior_c.precision
-                prec[k:, k:] = np.eye(3) / std**2
-                prior = LatentPrior(mean, prec)
-                init = None if init is None else np.r_[init, u0]
+            prior = self._prior_c
+        try:
+            w.prob = VirdoLatentProblem(
+                self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=w.x, force_N=w.force,
+                estimate_force=estimate_force, free_points=w.free,
+                free_weight=self.config.solver.free_space.weight, prior=prior, affine=self._affine,
+            )
+            t0 = time.perf_counter()
+            solver = self._warm_solver if self._warm else self._solver
+            res = solver.solve(w.prob, init=init)
+            if self._warm:
+                res = self._maybe_reanchor(w.prob, res, prior)
             else:
-                prior = self._prior_c
-            try:
-                prob = VirdoLatentProblem(
-                    self.model, obj_idx=self.obj_idx, theta_o=self.theta_o, points=x, force_N=force,
-                    estimate_force=estimate_force, free_points=free,
-                    free_weight=self.config.solver.free_space.weight, prior=prior, affine=self._affine,
-                )
-                t0 = time.perf_counter()
-                solver = self._warm_solver if self._warm else self._solver
-                res = solver.solve(prob, init=init)
-                if self._warm:
-                    res = self._maybe_reanchor(prob, res, prior)
-                else:
-                    self._since_cold = 0
-                solve_time = time.perf_counter() - t0
-            except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
-                res = None
-                reason = f"solver error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
-            if res is not None and res.ok and estimate_force:
-                force = res.c[k:].copy()
-                force_issue = self.force_range_issue(force)
-                if force_issue:
-                    guard = (EstimateStatus.FORCE_OUT_OF_RANGE, f"estimated {force_issue}")
-            if res is not None and not res.ok:
-                reason = f"solve {res.status.value}: {res.message}".rstrip(": ")
-        if force is None and self._last_force is not None:  # the joint estimate failed: hold the last force
-            force, source = self._last_force.copy(), "held"
-        elif force is None:
-            source = "none"
+                self._since_cold = 0
+            w.solve_time = time.perf_counter() - t0
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble: flag, go on
+            w.why = f"solver error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            return
+        w.res = res
+        if res.ok and estimate_force:
+            w.force = res.c[k:].copy()
+            force_issue = self.force_range_issue(w.force)
+            if force_issue:
+                w.guard = (EstimateStatus.FORCE_OUT_OF_RANGE, f"estimated {force_issue}")
+        if not res.ok:
+            w.why = f"solve {res.status.value}: {res.message}".rstrip(": ")
+
+    def _guard(self, w: _FrameWork) -> None:
+        """Whether the solve may be fused (``w.ok``: a usable solve with a finite covariance that passed the
+        envelope and fit checks), and the force the frame's shape uses: held where the joint estimate failed,
+        the last in-range one where the force is out of range (none before any: the nominal shape)."""
+        res = w.res
+        if w.force is None and self._last_force is not None:  # the joint estimate failed: hold the last force
+            w.force, w.source = self._last_force.copy(), "held"
+        elif w.force is None:
+            w.source = "none"
         ok = res is not None and res.ok and bool(np.all(np.isfinite(res.covariance)))
         if res is not None and res.ok and not ok:
-            reason = "solve gave no finite covariance"
-        if ok and res is not None and prob is not None and guard is None:
-            guard, dist, inliers = self._fit_guard(prob, res)
-        if ok and guard is None and res is not None and math.isfinite(res.residual):
+            w.why = "solve gave no finite covariance"
+        if ok and res is not None and w.prob is not None and w.guard is None:
+            w.guard, w.envelope_distance, w.inlier_fraction = self._fit_guard(w.prob, res)
+        if ok and w.guard is None and res is not None and math.isfinite(res.residual):
             # the running residual of accepted solves (a rejected cloud must not raise the re-anchoring bar)
             ema = self._residual_ema
             self._residual_ema = res.residual if ema is None else 0.8 * ema + 0.2 * res.residual
-        if guard is not None:  # not fused; the shape: the prediction, under the last in-range force
+        if w.guard is not None:  # not fused; the shape: the prediction, under the last in-range force
             ok = False
-            if guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE:
+            if w.guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE:
                 if self._last_good_force is not None:
-                    force, source = self._last_good_force.copy(), "held"
+                    w.force, w.source = self._last_good_force.copy(), "held"
                 else:
-                    force = None
-        z = res.c[:k] if ok and res is not None else None
-        R = res.covariance[:k, :k] if ok and res is not None else None
-        fstatus: FilterStatus | None = None
+                    w.force = None
+                    w.nominal = True  # no in-range force yet: the nominal shape
+        w.ok = ok
+
+    def _fuse(self, w: _FrameWork) -> None:
+        """The latent filter's step with the frame's measurement (none for a frame not to be fused): the code and
+        covariance the shape uses (``w.c``, ``w.cov``; without the filter, the solve's or the last ones)."""
+        k = self.k
+        res = w.res if w.ok else None
+        z = res.c[:k] if res is not None else None
+        R = res.covariance[:k, :k] if res is not None else None
         if self.filter is not None:
-            fstep = self.filter.step(z, R, t_ns)
-            fstatus = fstep.status if fstep is not None else FilterStatus.UNINITIALISED
+            fstep = self.filter.step(z, R, w.t_ns)
+            w.fstatus = fstep.status if fstep is not None else FilterStatus.UNINITIALISED
+            w.nis = fstep.nis if fstep is not None else float("nan")
             if fstep is not None:
-                c_used, cov_used = fstep.x[:k].copy(), fstep.P[:k, :k].copy()
-            else:
-                c_used, cov_used = None, None
-        elif ok and z is not None and R is not None:
-            c_used, cov_used = z.copy(), R.copy()
+                w.c, w.cov = fstep.x[:k].copy(), fstep.P[:k, :k].copy()
+        elif z is not None and R is not None:
+            w.c, w.cov = z.copy(), R.copy()
         else:
-            c_used, cov_used = self._last_c, self._last_cov
-        # status of the frame
-        if fstatus is FilterStatus.GATED:
-            status = EstimateStatus.GATED
-            reason = f"innovation NIS {fstep.nis:.1f} above the gate {self.filter.gate:.1f}"  # type: ignore[union-attr]
-        elif fstatus is FilterStatus.RESET:
-            status, reason = EstimateStatus.RESET, "filter re-initialised on this frame's solve"
-        elif ok:
-            status = EstimateStatus.OK
-        elif guard is not None:
-            status, reason = guard
-        elif len(x) < self.config.points.min_points:
-            status = EstimateStatus.NO_POINTS
-        else:
-            status = EstimateStatus.SOLVER_FAILED
-        if guard is not None and guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE and force is None:
-            c_used, cov_used = None, None  # no in-range force yet: the nominal shape
-            reason = f"{reason}; no in-range force yet: the nominal shape"
-        if c_used is None:
-            if status is not EstimateStatus.OK and guard is None:
-                status = EstimateStatus.NO_ESTIMATE
-            reason = reason or "no estimate yet"
-        if status is EstimateStatus.OK and source in ("held", "none"):
-            reason = "no usable force: held the last one" if source == "held" else "no force yet: mean force"
-        if c_used is None or force is None or len(x) == 0:
+            w.c, w.cov = self._last_c, self._last_cov
+        if w.nominal:
+            w.c, w.cov = None, None
+
+    def _classify(self, w: _FrameWork) -> tuple[EstimateStatus, str]:
+        """The frame's status and why, from what the steps found (the mesh step may still turn an ``ok`` into
+        ``shape_not_converged``): the filter's verdict on a fused solve first (gated, reset), then a fused one
+        (``ok``, saying where its force came from when not measured), a guard's, and a frame without a usable
+        solve (too few points, a failed solve; ``no_estimate`` where there is no code at all yet)."""
+        if w.fstatus is FilterStatus.GATED:
+            return EstimateStatus.GATED, f"innovation NIS {w.nis:.1f} above the gate {self.filter.gate:.1f}"  # type: ignore[union-attr]
+        if w.fstatus is FilterStatus.RESET:
+            return EstimateStatus.RESET, "filter re-initialised on this frame's solve"
+        if w.ok:
+            if w.source == "held":
+                return EstimateStatus.OK, "no usable force: held the last one"
+            if w.source == "none":
+                return EstimateStatus.OK, "no force yet: mean force"
+            return EstimateStatus.OK, "" if w.c is not None else "no estimate yet"
+        if w.guard is not None:
+            status, why = w.guard
+            return status, f"{why}; no in-range force yet: the nominal shape" if w.nominal else why
+        if w.c is None:
+            return EstimateStatus.NO_ESTIMATE, w.why or "no estimate yet"
+        if len(w.x) < self.config.points.min_points:
+            return EstimateStatus.NO_POINTS, w.why
+        return EstimateStatus.SOLVER_FAILED, w.why
+
+    def _shape(self, w: _FrameWork, status: EstimateStatus, reason: str) -> ShapeEstimate:
+        """The frame's estimate: its residual at the code used, the deformed mesh (:meth:`_make`), and the state
+        the next frames start from (the last good force, the last code, the history)."""
+        c, force, x, prob = w.c, w.force, w.x, w.prob
+        if c is None or force is None or len(x) == 0:
             residual = float("nan")
         elif prob is not None:
-            v = np.r_[c_used, force] if prob.estimate_force else np.asarray(c_used)
+            v = np.r_[c, force] if prob.estimate_force else np.asarray(c)
             if status is EstimateStatus.OK:  # first order from the solve's last linearisation (c moved < 1 std)
                 residual = prob.residual_near(v)
             else:
                 residual = float(np.abs(prob.evaluate(v)[: prob.num_data]).mean())
         else:
-            residual = self._residual(x, c_used, force)
+            residual = self._residual(x, c, force)
+        res = w.res
         est = self._make(
-            t_ns=t_ns, status=status, reason=reason, c=c_used, cov=cov_used, force=force, force_source=source,
-            residual=residual, iterations=res.iterations if res is not None else 0, res=res, fstatus=fstatus,
-            num_points=len(x), solve_time_s=solve_time,
+            t_ns=w.t_ns, status=status, reason=reason, c=c, cov=w.cov, force=force, force_source=w.source,
+            residual=residual, iterations=res.iterations if res is not None else 0, res=res, fstatus=w.fstatus,
+            num_points=len(x), solve_time_s=w.solve_time,
         )
-        est = replace(est, envelope_distance=dist, inlier_fraction=inliers)
-        if ok and force is not None:
+        est = replace(est, envelope_distance=w.envelope_distance, inlier_fraction=w.inlier_fraction)
+        if w.ok and force is not None:
             self._last_good_force = np.asarray(force, dtype=np.float64).copy()
-        if c_used is not None:
-            self._last_c, self._last_cov = np.asarray(c_used).copy(), None if cov_used is None else cov_used.copy()
+        if c is not None:
+            self._last_c, self._last_cov = np.asarray(c).copy(), None if w.cov is None else w.cov.copy()
         kept = est if self.config.keep_shapes else without_shape(est)
-        self._records.append(_FrameRecord(t_ns, x, None if force is None else force.copy(), source, kept))
+        self._records.append(_FrameRecord(w.t_ns, x, None if force is None else force.copy(), w.source, kept))
         return est
 
     def run(self, frames: Iterable[EstimatorFrame | Sequence[Any]]) -> list[ShapeEstimate]:
@@ -1119,12 +1101,6 @@ class Estimator:
         grid = evaluate_sdf_grid(sdf, GridConfig(resolution=res))
         mesh = marching_cubes(grid)
         return self.info.to_metres(mesh.vertices), np.asarray(mesh.faces, dtype=np.int32)
-
-
-def without_shape(est: ShapeEstimate) -> ShapeEstimate:
-    """``est`` with empty ``vertices_m`` and ``deflection_m`` (every other field kept): what a long history holds."""
-    empty = np.zeros((0, 3))
-    return replace(est, vertices_m=empty, deflection_m=empty)
 
 
 def _display_mesh(

@@ -22,7 +22,6 @@ and ``Qs[k+1]`` for the transition k → k+1 and returns four values; ``update``
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -32,6 +31,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
 from virdo_est.errors import ConfigError, VirdoError
+from virdo_est.records import FilterStatus  # defined there (no torch), re-exported here
 
 MotionModel = Literal["random_walk", "constant_velocity"]
 
@@ -82,23 +82,6 @@ class FilterConfig:
             raise ConfigError(
                 f"filter config: max_consecutive_gated must be >= 1, not {self.max_consecutive_gated}"
             )
-
-
-class FilterStatus(enum.Enum):
-    """What the filter did with a frame's measurement."""
-
-    INITIALISED = "initialised"
-    """First usable measurement: the state was set to it."""
-    FUSED = "fused"
-    """Predicted and updated."""
-    GATED = "gated"
-    """The innovation failed the gate: predicted only, frame flagged."""
-    SKIPPED = "skipped"
-    """No usable measurement (NaN, not SPD, solver failure): predicted only."""
-    RESET = "reset"
-    """The state diverged or too many frames were gated: re-initialised to the measurement (new segment)."""
-    UNINITIALISED = "uninitialised"
-    """No usable measurement has arrived yet: no estimate."""
 
 
 @dataclass(frozen=True)

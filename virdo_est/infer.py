@@ -25,13 +25,12 @@ part of a joint variable is in newtons (object frame, the fixture's reaction, as
 from __future__ import annotations
 
 import abc
-import enum
 import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal, Protocol
 
 import numpy as np
 import torch
@@ -39,6 +38,7 @@ from torch import Tensor, nn
 
 from virdo_est.errors import ConfigError, VirdoError
 from virdo_est.model.hyper import HypoParams, hypo_forward
+from virdo_est.records import SolveStatus  # defined there (no torch), re-exported here
 
 if TYPE_CHECKING:
     from virdo_est.model import VirdoModel
@@ -48,25 +48,6 @@ RobustLoss = Literal["none", "huber", "cauchy"]
 
 class InferenceError(VirdoError):
     """A latent problem was built from unusable input (wrong shapes, unknown object)."""
-
-
-class SolveStatus(enum.Enum):
-    """How a solve ended. ``ok`` ones carry a usable estimate."""
-
-    CONVERGED = "converged"
-    """The step (in the metric of the posterior information) or the cost change fell below tolerance."""
-    MAX_ITERATIONS = "max_iterations"
-    """The iteration budget ran out; the estimate is the best one seen."""
-    NO_DATA = "no_data"
-    """Too few finite observed points to constrain the latent."""
-    NON_FINITE = "non_finite"
-    """The residuals or the Jacobian became NaN/inf at the starting point."""
-    DIVERGED = "diverged"
-    """No step decreased the cost (damping ran away) or the cost became non-finite and could not recover."""
-
-    @property
-    def ok(self) -> bool:
-        return self in (SolveStatus.CONVERGED, SolveStatus.MAX_ITERATIONS)
 
 
 @dataclass(frozen=True)
@@ -182,8 +163,23 @@ class AdamConfig:
             raise ConfigError(f"adam config: steps >= 1, lr > 0, init_std >= 0, noise_sigma > 0; got {self}")
 
 
+class LatentSolver(Protocol):
+    """What the estimator needs of a latent solver: ``solve(problem, init)`` → :class:`SolveResult`, and whether
+    its cold start is the prior mean (``cold_from_prior``). Such a solver is started there on a frame without a
+    warm start, and a warm solve can be *re-anchored*: solved again from the prior mean, the lower cost kept
+    (:class:`LevenbergMarquardtSolver`, :class:`GaussNewtonSolver`); one that draws its own start
+    (:class:`AdamSolver`: a seeded N(0, init_std²)) gets ``init=None`` when cold and is never re-anchored."""
+
+    cold_from_prior: ClassVar[bool]
+
+    def solve(self, problem: LatentProblem, init: np.ndarray | None = None) -> SolveResult: ...
+
+
 class AdamSolver:
     """Adam on ``mean |r_data|`` (+ optional prior), as the paper's inference."""
+
+    cold_from_prior: ClassVar[bool] = False
+    """Cold, it starts from its own seeded draw (:class:`LatentSolver`)."""
 
     def __init__(self, config: AdamConfig | None = None) -> None:
         self.config = config or AdamConfig()
@@ -323,6 +319,9 @@ class LevenbergMarquardtSolver:
     whose start is already within a tenth of a standard deviation costs one. The returned covariance is
     ``(Jᵀ W J / σ² + Λ)⁻¹`` at the estimate (optionally scaled by the fitted variance factor).
     """
+
+    cold_from_prior: ClassVar[bool] = True
+    """Cold, it starts from the prior mean (:class:`LatentSolver`): a warm solve can be re-anchored there."""
 
     def __init__(self, config: LMConfig | None = None) -> None:
         self.config = config or LMConfig()
