@@ -142,24 +142,16 @@ def mesh_encode_figures(n_vertices: int = 10242, repeat: int = 5) -> str:
     """ms per frame to serialise the annotated log's SceneUpdate mesh: numpy writer vs rosbags on objects."""
     from replay.sinks import FrameOutput
     from replay.sinks.mcap_sink import SCENE_UPDATE, _Encoder
+    from virdo_est.records import EstimateStatus, ShapeEstimate
 
     rng = np.random.default_rng(0)
     v = rng.normal(size=(n_vertices, 3)).astype(np.float32)
-    out = FrameOutput(
-        index=0,
-        log_time_ns=0,
-        stamp_ns=0,
-        frame_id="tool",
-        vertices_m=v,
-        faces=rng.integers(0, n_vertices, size=(2 * n_vertices, 3)),
-        deflection_m=0.01 * v,
-        latent=np.zeros(4),
-        latent_cov=np.eye(4),
-        status="converged",
-        flagged=False,
-        residual=0.0,
-        iterations=0,
+    est = ShapeEstimate(
+        t_ns=0, status=EstimateStatus.OK, flagged=False, reason="", latent=np.zeros(4), latent_cov=np.eye(4),
+        force_N=np.zeros(3), vertices_m=v, faces=rng.integers(0, n_vertices, size=(2 * n_vertices, 3)),
+        deflection_m=0.01 * v, tip_deflection_m=np.zeros(3), max_deflection_m=0.0, residual=0.0, iterations=0,
     )
+    out = FrameOutput(estimate=est, index=0, log_time_ns=0, stamp_ns=0, frame_id="tool")
     enc = _Encoder(2, "/virdo_est", None)
     assert enc.mesh_bytes(out) == enc._ser(SCENE_UPDATE, enc.mesh_dict(out))
     t = time.perf_counter()

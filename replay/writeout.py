@@ -23,45 +23,37 @@ from replay.errors import ReplayError
 from replay.sinks import FrameOutput
 
 if TYPE_CHECKING:
-    from replay.pipeline import FrameResult, ReplayOptions
+    from replay.options import ReplayOptions
+    from replay.records import DepthImage, Frame
+    from replay.results import FrameResult
     from replay.topics import TopicSelection
 
 
 def frame_output(result: FrameResult, *, object_frame: str) -> FrameOutput:
-    """One :class:`FrameOutput` from a frame's result (without the depth image: see :func:`with_depth`)."""
-    est = result.estimate
-    status = getattr(est.status, "value", str(est.status))
+    """One :class:`FrameOutput` from a frame's result: its estimate and the frame's context (without the depth
+    image: see :func:`with_depth`)."""
     return FrameOutput(
+        estimate=result.estimate,
         index=result.index,
         log_time_ns=result.log_time_ns,
         stamp_ns=result.stamp_ns,
         frame_id=object_frame,
-        vertices_m=np.asarray(est.vertices_m, dtype=np.float32),
-        faces=np.asarray(est.faces, dtype=np.int32),
-        deflection_m=np.asarray(est.deflection_m, dtype=np.float32),
-        latent=np.asarray(est.latent, dtype=np.float64),
-        latent_cov=np.asarray(est.latent_cov, dtype=np.float64),
-        status=str(status),
-        flagged=bool(est.flagged),
-        residual=float(est.residual),
-        iterations=int(est.iterations),
         wrench_force_N=result.contact_force_sensor_N,
         wrench_torque_Nm=result.contact_torque_sensor_Nm,
         wrench_frame_id=result.wrench_frame_id if result.contact_force_sensor_N is not None else "",
-        tip_deflection_m=np.asarray(est.tip_deflection_m, dtype=np.float64),
-        reason=str(est.reason or result.note),
+        note=result.note,
         cloud_m=result.cloud_m,
         T_world_object=result.T_world_object,
         T_world_camera=result.T_world_camera,
     )
 
 
-def camera_matrix(frame: Any) -> np.ndarray | None:
+def camera_matrix(frame: Frame) -> np.ndarray | None:
     """A :class:`~replay.records.Frame`'s intrinsics K (3, 3), None without a CameraInfo."""
     return None if frame.camera_info is None else np.asarray(frame.camera_info.K, dtype=np.float64).reshape(3, 3)
 
 
-def with_depth(out: FrameOutput, depth: Any, K: Any) -> FrameOutput:
+def with_depth(out: FrameOutput, depth: DepthImage, K: np.ndarray | None) -> FrameOutput:
     """``out`` with its frame's depth image (a :class:`~replay.records.DepthImage`) and intrinsics (3, 3) for
     Rerun: a 16UC1 image as recorded, any other as float32 metres."""
     raw = np.asarray(depth.pixels)
@@ -84,7 +76,7 @@ class WriteOptions:
     re-reading the log."""
 
     @classmethod
-    def of(cls, options: Any, *, depth_attached: bool = False) -> WriteOptions:
+    def of(cls, options: ReplayOptions, *, depth_attached: bool = False) -> WriteOptions:
         """From a ``ReplayOptions``."""
         return cls(options.rrd, options.mcap, options.time_source, options.max_frames, depth_attached)
 

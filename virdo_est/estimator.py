@@ -367,8 +367,8 @@ class EstimatorConfig:
     """Whether the history (``estimates``, the smoother's input) keeps each frame's vertex and deflection arrays
     (2 × V × 3 float64: 66 kB a frame for the spatula's 1373 vertices). False keeps every other field of each
     estimate, with empty ``vertices_m`` / ``deflection_m``; ``step`` still returns the full estimate, and
-    smoothing recomputes every shape. The replay pipeline runs this way (with its own results slimmed too, its
-    peak RSS grew by 16 kB a frame instead of 64 kB)."""
+    smoothing recomputes every shape. The replay session runs this way (with its consumers keeping only what
+    each needs, its peak RSS grew by 16 kB a frame instead of 64 kB)."""
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict of the resolved config (saved next to outputs)."""

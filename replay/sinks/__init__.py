@@ -1,20 +1,22 @@
 """Output sinks: the annotated log (:class:`McapAnnotator`) and the Rerun recording (:class:`RerunSink`).
 
 Both take a stream of :class:`FrameOutput` records (one per replayed frame, built by the pipeline from a
-:class:`~replay.records.Frame` and a ``ShapeEstimate``), in non-decreasing ``log_time_ns`` order, and both
-write atomically: everything goes to a temporary file in the output's directory, renamed onto the output
-path only when the ``with`` block exits cleanly, so an interrupted run leaves no file that looks complete.
+:class:`~virdo_est.records.ShapeEstimate` and its :class:`~replay.records.Frame`'s context), in non-decreasing
+``log_time_ns`` order, and both write atomically: everything goes to a temporary file in the output's directory,
+renamed onto the output path only when the ``with`` block exits cleanly, so an interrupted run leaves no file that
+looks complete.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from replay.errors import ReplayError
+from virdo_est.records import EstimateStatus, ShapeEstimate
 
 if TYPE_CHECKING:
     from replay.sinks.mcap_sink import McapAnnotator
@@ -33,15 +35,19 @@ def _arr(name: str, value: object, shape: tuple[int | None, ...], dtype: type, i
 
 @dataclass(frozen=True)
 class FrameOutput:
-    """One replayed frame's estimate, as the sinks write it.
+    """One replayed frame as the sinks write it: the frame's :class:`~virdo_est.records.ShapeEstimate` and the
+    frame's context (its times, frame ids, the wrench used, the cloud and depth image for the Rerun view).
+
+    It is what crosses into the writer process, so it is checked here (shapes, index ranges, times) and its
+    estimate's arrays brought to the dtypes the sinks write: ``vertices_m`` / ``deflection_m`` (V, 3) float32,
+    ``faces`` (F, 3) int32 (same topology every frame), ``latent`` (k,) / ``latent_cov`` (k, k) /
+    ``tip_deflection_m`` (3,) float64. The estimate's fields are read through it (``vertices_m``, ``status``
+    as its name, ``flagged``, ``residual``: metres, mean |SDF|, ``iterations``; ``reason``: the estimate's, or
+    the frame's ``note`` when it gives none).
 
     Times: ``log_time_ns`` is the log time of the frame's depth image (the annotated log writes every
     estimate message at exactly this log time), ``stamp_ns`` the frame's aligned stamp (header clock).
-    Geometry is in ``frame_id``, the object frame, metres: ``vertices_m`` (V, 3) float32 deformed mesh
-    vertices, ``faces`` (F, 3) int32 (same topology every frame), ``deflection_m`` (V, 3) float32 per-vertex
-    displacement from the nominal shape (nominal = vertices - deflection), ``tip_deflection_m`` (3,).
-    Latent state: ``latent`` (k,) float64, ``latent_cov`` (k, k) float64; solver: ``status`` (name),
-    ``flagged``, ``reason``, ``residual`` (metres, mean |SDF|), ``iterations``.
+    Geometry is in ``frame_id``, the object frame, metres (nominal = vertices - deflection).
     Wrench: the compensated contact wrench used, ``wrench_force_N`` (3,), ``wrench_torque_Nm`` (3,) in
     ``wrench_frame_id`` (None when the frame had no F/T).
     Optional, for the Rerun view: ``cloud_m`` (N, 3) float32 cropped object cloud in ``frame_id``;
@@ -51,24 +57,16 @@ class FrameOutput:
     ``T_world_object`` and ``T_world_camera`` (4, 4) float64 poses in the world frame.
     """
 
+    estimate: ShapeEstimate
     index: int
     log_time_ns: int
     stamp_ns: int
     frame_id: str
-    vertices_m: NDArray[np.float32]
-    faces: NDArray[np.int32]
-    deflection_m: NDArray[np.float32]
-    latent: NDArray[np.float64]
-    latent_cov: NDArray[np.float64]
-    status: str
-    flagged: bool
-    residual: float
-    iterations: int
     wrench_force_N: NDArray[np.float64] | None = None  # noqa: N815 (unit suffix, as in docs/interfaces.md)
     wrench_torque_Nm: NDArray[np.float64] | None = None  # noqa: N815
     wrench_frame_id: str = ""
-    tip_deflection_m: NDArray[np.float64] | None = None
-    reason: str = ""
+    note: str = ""
+    """What the frame's preprocessing met (an empty crop, no TF), shown as ``reason`` where the estimate has none."""
     cloud_m: NDArray[np.float32] | None = None
     depth_m: NDArray[np.float32] | None = None
     K: NDArray[np.float64] | None = None
@@ -81,16 +79,24 @@ class FrameOutput:
     def __post_init__(self) -> None:
         i = self.index
         s = object.__setattr__
-        s(self, "vertices_m", _arr("vertices_m", self.vertices_m, (None, 3), np.float32, i))
-        s(self, "faces", _arr("faces", self.faces, (None, 3), np.int32, i))
-        v = self.vertices_m.shape[0]
-        s(self, "deflection_m", _arr("deflection_m", self.deflection_m, (v, 3), np.float32, i))
-        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= v):
+        est = self.estimate
+        if not isinstance(est, ShapeEstimate) or not isinstance(est.status, EstimateStatus):
+            raise ReplayError(f"FrameOutput {i}: estimate must be a ShapeEstimate, got {type(est).__name__}")
+        vertices = _arr("vertices_m", est.vertices_m, (None, 3), np.float32, i)
+        faces = _arr("faces", est.faces, (None, 3), np.int32, i)
+        v = vertices.shape[0]
+        deflection = _arr("deflection_m", est.deflection_m, (v, 3), np.float32, i)
+        if faces.size and (faces.min() < 0 or faces.max() >= v):
             raise ReplayError(f"FrameOutput {i}: faces index outside the {v} vertices")
-        s(self, "latent", _arr("latent", self.latent, (None,), np.float64, i))
-        k = self.latent.shape[0]
-        s(self, "latent_cov", _arr("latent_cov", self.latent_cov, (k, k), np.float64, i))
-        for name in ("wrench_force_N", "wrench_torque_Nm", "tip_deflection_m"):
+        latent = _arr("latent", est.latent, (None,), np.float64, i)
+        k = latent.shape[0]
+        s(self, "estimate", replace(
+            est, vertices_m=vertices, faces=faces, deflection_m=deflection, latent=latent,
+            latent_cov=_arr("latent_cov", est.latent_cov, (k, k), np.float64, i),
+            tip_deflection_m=_arr("tip_deflection_m", est.tip_deflection_m, (3,), np.float64, i),
+            residual=float(est.residual), iterations=int(est.iterations), flagged=bool(est.flagged),
+        ))
+        for name in ("wrench_force_N", "wrench_torque_Nm"):
             if getattr(self, name) is not None:
                 s(self, name, _arr(name, getattr(self, name), (3,), np.float64, i))
         if (self.wrench_force_N is None) != (self.wrench_torque_Nm is None):
@@ -111,6 +117,59 @@ class FrameOutput:
         if self.log_time_ns < 0:
             raise ReplayError(f"FrameOutput {i}: log_time_ns {self.log_time_ns} is negative")
 
+    # the estimate's fields, as the sinks read them
+    @property
+    def vertices_m(self) -> NDArray[np.float32]:
+        """(V, 3) float32 deformed mesh vertices (m)."""
+        return self.estimate.vertices_m
+
+    @property
+    def faces(self) -> NDArray[np.int32]:
+        """(F, 3) int32 triangles."""
+        return self.estimate.faces
+
+    @property
+    def deflection_m(self) -> NDArray[np.float32]:
+        """(V, 3) float32 per-vertex displacement from the nominal shape (m)."""
+        return self.estimate.deflection_m
+
+    @property
+    def latent(self) -> NDArray[np.float64]:
+        """(k,) latent code."""
+        return self.estimate.latent
+
+    @property
+    def latent_cov(self) -> NDArray[np.float64]:
+        """(k, k) its covariance."""
+        return self.estimate.latent_cov
+
+    @property
+    def tip_deflection_m(self) -> NDArray[np.float64]:
+        """(3,) tip deflection (m)."""
+        return self.estimate.tip_deflection_m
+
+    @property
+    def status(self) -> str:
+        """The estimate's status, by name (``EstimateStatus`` value)."""
+        return str(self.estimate.status.value)
+
+    @property
+    def flagged(self) -> bool:
+        return self.estimate.flagged
+
+    @property
+    def residual(self) -> float:
+        return self.estimate.residual
+
+    @property
+    def iterations(self) -> int:
+        return self.estimate.iterations
+
+    @property
+    def reason(self) -> str:
+        """Why the frame is flagged (the estimate's reason, else the frame's note)."""
+        return str(self.estimate.reason or self.note)
+
     @property
     def deflection_norm_m(self) -> NDArray[np.float32]:
         """(V,) float32 metres: per-vertex deflection magnitude."""
@@ -118,12 +177,8 @@ class FrameOutput:
 
     @property
     def tip(self) -> NDArray[np.float64]:
-        """``tip_deflection_m``, or the largest vertex deflection when not given, (3,) metres."""
-        if self.tip_deflection_m is not None:
-            return self.tip_deflection_m
-        if self.deflection_m.shape[0] == 0:
-            return np.zeros(3)
-        return self.deflection_m[int(np.argmax(self.deflection_norm_m))].astype(np.float64)
+        """``tip_deflection_m`` (3,) metres."""
+        return self.tip_deflection_m
 
 
 def deflection_colors(magnitude_m: NDArray[np.floating], *, scale_m: float) -> NDArray[np.uint8]:

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from replay.sinks.rosmsg import header_dict, serialize, typestore
+from virdo_est.records import EstimateStatus, ShapeEstimate
 
 T0 = 1_700_000_000_000_000_000
 FRAME_DT = 33_333_333
@@ -32,6 +33,25 @@ COLOR_TOPIC = "/camera/color/image_raw"
 WRENCH_TOPIC = "/ft/wrench"
 CLOUD_TOPIC = "/camera/depth/points"
 K = np.array([[50.0, 0.0, 3.5], [0.0, 52.0, 2.5], [0.0, 0.0, 1.0]])
+
+
+def shape_estimate(
+    vertices_m: np.ndarray, faces: np.ndarray, deflection_m: np.ndarray, latent: np.ndarray, latent_cov: np.ndarray,
+    *, status: EstimateStatus = EstimateStatus.OK, flagged: bool | None = None, reason: str = "",
+    residual: float = 0.0, iterations: int = 0, tip_deflection_m: np.ndarray | None = None, t_ns: int = 0,
+) -> ShapeEstimate:
+    """A synthetic :class:`ShapeEstimate` for the sinks' tests (force, largest deflection filled in; ``flagged``
+    None: every status but ok; ``tip_deflection_m`` None: the largest vertex deflection)."""
+    d = np.asarray(deflection_m, dtype=np.float64)
+    norms = np.linalg.norm(d, axis=1) if len(d) else np.zeros(1)
+    tip = d[int(np.argmax(norms))] if tip_deflection_m is None and len(d) else (
+        np.zeros(3) if tip_deflection_m is None else tip_deflection_m)
+    return ShapeEstimate(
+        t_ns=t_ns, status=status, flagged=status is not EstimateStatus.OK if flagged is None else flagged,
+        reason=reason, latent=latent, latent_cov=latent_cov, force_N=np.zeros(3), vertices_m=vertices_m, faces=faces,
+        deflection_m=deflection_m, tip_deflection_m=np.asarray(tip, dtype=np.float64),
+        max_deflection_m=float(norms.max()), residual=residual, iterations=iterations,
+    )
 
 
 def force_at(t_ns: int | np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from replay.cli import main
 from replay.sinks import FrameOutput, McapAnnotator
 from replay.sources.summary import inspect_log
-from tests.replay.conftest import K, write_session
+from tests.replay.conftest import K, shape_estimate, write_session
 
 
 def outputs(s, n_vertices: int = 12) -> list[FrameOutput]:
@@ -25,11 +25,11 @@ def outputs(s, n_vertices: int = 12) -> list[FrameOutput]:
         defl = np.zeros((n_vertices, 3), np.float32)
         defl[0, 2] = 0.001 * (i + 1)  # the tip: 1, 2, ... mm
         outs.append(FrameOutput(
-            index=i, log_time_ns=t_log, stamp_ns=t_stamp, frame_id="tool", vertices_m=nominal + defl, faces=faces,
-            deflection_m=defl, latent=rng.normal(size=3), latent_cov=np.eye(3), status="converged",
-            flagged=i == 2, residual=1e-3, iterations=4, wrench_force_N=np.ones(3), wrench_torque_Nm=np.zeros(3),
-            wrench_frame_id="tool", tip_deflection_m=defl[0].astype(np.float64), reason="",
-            cloud_m=nominal[:5], depth_m=np.full((6, 8), 0.5, np.float32), K=K,
+            estimate=shape_estimate(nominal + defl, faces, defl, rng.normal(size=3), np.eye(3), flagged=i == 2,
+                                    residual=1e-3, iterations=4, tip_deflection_m=defl[0].astype(np.float64)),
+            index=i, log_time_ns=t_log, stamp_ns=t_stamp, frame_id="tool", wrench_force_N=np.ones(3),
+            wrench_torque_Nm=np.zeros(3), wrench_frame_id="tool", cloud_m=nominal[:5],
+            depth_m=np.full((6, 8), 0.5, np.float32), K=K,
             camera_frame_id="camera_depth_optical_frame", T_world_object=np.eye(4), T_world_camera=np.eye(4)))
     return outs
 
@@ -46,7 +46,7 @@ def test_inspect_decodes_the_estimate_topics(tmp_path: Path, kind: str, suffix: 
     state, mesh = by["/virdo_est/state"], by["/virdo_est/mesh"]
     assert state.decodable
     assert mesh.decodable
-    assert state.summary == "4 estimates (1 flagged), latent dim 3, largest tip deflection 4.00 mm; converged 4"
+    assert state.summary == "4 estimates (1 flagged), latent dim 3, largest tip deflection 4.00 mm; ok 4"
     assert mesh.summary == "4 scene updates (entities: virdo_est/mesh); last mesh 12 vertices, 20 triangles"
     assert by["/virdo_est/state"].role is None  # decoded for the report, never used as input
 

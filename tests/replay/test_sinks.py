@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,8 @@ from replay.errors import ReplayError
 from replay.sinks import FrameOutput, McapAnnotator, RerunSink
 from replay.sources import open_log
 from replay.sources.decode import decode_point_cloud
-from tests.replay.conftest import K
+from tests.replay.conftest import K, shape_estimate
+from virdo_est.records import EstimateStatus
 
 MakeSession = Callable[..., Any]
 PREFIX = "/virdo_est"
@@ -46,24 +48,19 @@ def synthetic_outputs(s: Any, *, n_vertices: int = 30, k: int = 4, seed: int = 1
         a = rng.normal(size=(k, k))
         outs.append(
             FrameOutput(
+                estimate=shape_estimate(
+                    nominal + defl, faces, defl, rng.normal(size=k), a @ a.T + np.eye(k),
+                    status=EstimateStatus.OK if i % 2 == 0 else EstimateStatus.SHAPE_NOT_CONVERGED,
+                    flagged=i == 3, residual=1e-3 * (i + 1), iterations=3 + i,
+                    tip_deflection_m=defl[0].astype(np.float64), reason="residual high" if i == 3 else "",
+                ),
                 index=i,
                 log_time_ns=t_log,
                 stamp_ns=t_stamp,
                 frame_id="tool",
-                vertices_m=nominal + defl,
-                faces=faces,
-                deflection_m=defl,
-                latent=rng.normal(size=k),
-                latent_cov=a @ a.T + np.eye(k),
-                status="converged" if i % 2 == 0 else "max_iterations",
-                flagged=i == 3,
-                residual=1e-3 * (i + 1),
-                iterations=3 + i,
                 wrench_force_N=None if i == 1 else rng.normal(size=3),
                 wrench_torque_Nm=None if i == 1 else rng.normal(size=3),
                 wrench_frame_id="tool",
-                tip_deflection_m=defl[0].astype(np.float64),
-                reason="residual high" if i == 3 else "",
                 cloud_m=nominal[:10],
                 depth_m=np.full((6, 8), 0.5, np.float32),
                 K=K,
@@ -269,9 +266,10 @@ def test_estimates_out_of_order_and_bad_records(make_session: MakeSession, tmp_p
         ann.write(outputs[1])
     assert not out.exists()
     with pytest.raises(ReplayError, match=r"deflection_m has shape \(3, 3\), expected \(30, 3\)"):
-        FrameOutput(**{**outputs[0].__dict__, "deflection_m": np.zeros((3, 3))})
+        FrameOutput(**{**outputs[0].__dict__,
+                       "estimate": replace(outputs[0].estimate, deflection_m=np.zeros((3, 3)))})
     with pytest.raises(ReplayError, match="faces index outside"):
-        FrameOutput(**{**outputs[0].__dict__, "faces": np.array([[0, 1, 99]])})
+        FrameOutput(**{**outputs[0].__dict__, "estimate": replace(outputs[0].estimate, faces=np.array([[0, 1, 99]]))})
     with pytest.raises(ReplayError, match="overwrite the input"):
         McapAnnotator(s.path, s.path)
     with pytest.raises(ReplayError, match="topic prefix"):
@@ -368,7 +366,8 @@ def test_rerun_recording(make_session: MakeSession, tmp_path: Path) -> None:
 def test_rerun_rejects_changing_topology(make_session: MakeSession, tmp_path: Path) -> None:
     s = make_session("mcap_ros2")
     outputs = synthetic_outputs(s)
-    other = FrameOutput(**{**outputs[1].__dict__, "faces": outputs[1].faces[:-1]})
+    fewer = replace(outputs[1].estimate, faces=outputs[1].faces[:-1])
+    other = FrameOutput(**{**outputs[1].__dict__, "estimate": fewer})
     path = tmp_path / "x.rrd"
     with pytest.raises(ReplayError, match="topology changed"), RerunSink(path) as sink:  # noqa: PT012 (the failure is mid-run)
         sink.write(outputs[0])
@@ -378,7 +377,7 @@ def test_rerun_rejects_changing_topology(make_session: MakeSession, tmp_path: Pa
 
 @pytest.mark.parametrize("ros_version", [1, 2])
 @pytest.mark.parametrize(
-    ("n_vertices", "status", "frame_id"), [(1, "x", "t"), (7, "converged", "wérkzeug"), (500, "", "")]
+    ("n_vertices", "status", "frame_id"), [(1, "ok", "t"), (7, "shape_not_converged", "wérkzeug"), (500, "gated", "")]
 )
 def test_fast_mesh_encoding_is_byte_identical_to_rosbags(
     ros_version: int, n_vertices: int, status: str, frame_id: str
@@ -388,19 +387,12 @@ def test_fast_mesh_encoding_is_byte_identical_to_rosbags(
     rng = np.random.default_rng(n_vertices)
     v = rng.normal(size=(n_vertices, 3)).astype(np.float32)
     out = FrameOutput(
+        estimate=shape_estimate(v, rng.integers(0, n_vertices, size=(2 * n_vertices + 1, 3)), 0.01 * v, np.zeros(2),
+                                np.eye(2), status=EstimateStatus(status), flagged=False),
         index=n_vertices,
         log_time_ns=5,
         stamp_ns=1_700_000_000_123_456_789,
         frame_id=frame_id,
-        vertices_m=v,
-        faces=rng.integers(0, n_vertices, size=(2 * n_vertices + 1, 3)),
-        deflection_m=0.01 * v,
-        latent=np.zeros(2),
-        latent_cov=np.eye(2),
-        status=status,
-        flagged=False,
-        residual=0.0,
-        iterations=0,
     )
     enc = _Encoder(ros_version, "/virdo_est", None)
     reference = enc._ser(SCENE_UPDATE, enc.mesh_dict(out))  # rosbags' own serializer on the full message
