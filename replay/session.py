@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -44,6 +45,7 @@ from virdo_est.records import without_shape
 
 if TYPE_CHECKING:
     from replay.sinks import FrameOutput
+    from replay.sources.base import LogSource
     from replay.topics import TopicSelection
     from virdo_est.estimator import Estimator
     from virdo_est.model import VirdoModel
@@ -69,7 +71,7 @@ __all__ = [
 # ---------------------------------------------------------------------------------------------------------
 # set-up
 # ---------------------------------------------------------------------------------------------------------
-def resolve_object(model: Any, options: ReplayOptions, calib: CalibrationFile | None, truth: Path | None) -> str:
+def resolve_object(model: VirdoModel, options: ReplayOptions, calib: CalibrationFile | None, truth: Path | None) -> str:
     names = [o.name for o in model.objects]
     if options.object_name is not None:
         if options.object_name not in names:
@@ -269,7 +271,7 @@ class CallbackConsumer:
     """``ReplayOptions.on_frame``: called with each kept frame's :class:`~replay.sinks.FrameOutput` (no depth
     image): how a time slice of :mod:`replay.batch` hands its estimates back."""
 
-    def __init__(self, on_frame: Any, *, object_frame: str) -> None:
+    def __init__(self, on_frame: Callable[[FrameOutput], None], *, object_frame: str) -> None:
         self._on_frame = on_frame
         self._object_frame = object_frame
 
@@ -388,7 +390,7 @@ def _progress(total: int | None, enabled: bool, desc: str) -> Any:
     return tqdm(total=total, disable=not enabled, desc=desc, unit="frame", leave=False, dynamic_ncols=True)
 
 
-def _depth_count(source: Any, topic: str) -> int | None:
+def _depth_count(source: LogSource, topic: str) -> int | None:
     try:
         return int(source.topic(topic).count)
     except Exception:  # a count is only for the progress bar
@@ -398,9 +400,10 @@ def _depth_count(source: Any, topic: str) -> int | None:
 class ReplaySession:
     """One replay of one log (:func:`replay.pipeline.replay_log` is ``ReplaySession(log, options).run()``).
 
-    The constructor does the set-up that needs no pass over the frames and names a bad input before any work
-    (the log first, then the outputs, the truth sidecar, the model and the object); :meth:`run` estimates every
-    frame, feeds the consumers and returns the :class:`~replay.results.ReplayReport`.
+    The constructor does the set-up that needs no pass over the frames and names a bad input before any work (in
+    this order: the log, the outputs, the truth sidecar, the log's topics, the calibration file, the model and the
+    object); :meth:`run` estimates every frame, feeds the consumers and returns the
+    :class:`~replay.results.ReplayReport`.
     """
 
     def __init__(self, log: Path, options: ReplayOptions) -> None:
@@ -457,7 +460,7 @@ class ReplaySession:
             fixture_boxes, note = default_exclusions(self.info, frame=frame)
         return calib_file, PreprocessConfig(object_frame=frame, exclude_object=fixture_boxes), note
 
-    def _tare(self, source: Any, selection: TopicSelection) -> tuple[FTCalibration, str, dict[str, Any] | None]:
+    def _tare(self, source: LogSource, selection: TopicSelection) -> tuple[FTCalibration, str, dict[str, Any] | None]:
         """The F/T compensation: the calibration file's ``[ft]``, the bias of the first rest stretch (``--tare
         auto``) or none; a line saying which, and the rest stretch's figures for the report."""
         ft = self.calib.ft if self.calib is not None else None
@@ -521,8 +524,10 @@ class ReplaySession:
                 report,
             ]
             try:
-                align_stats, forward = self._estimate(source, selection, pre=pre, estimator=estimator, consumers=consumers,
-                                             flags=flags, prefetch=not isinstance(writer, StreamingWriter))
+                align_stats, forward = self._estimate(
+                    source, selection, pre=pre, estimator=estimator, consumers=consumers, flags=flags,
+                    prefetch=not isinstance(writer, StreamingWriter),
+                )
                 if opts.smooth == "rts":
                     t0 = time.perf_counter()
                     waited = writer.wait_s if writer is not None else 0.0
@@ -600,7 +605,7 @@ class ReplaySession:
         for consumer in consumers:
             consumer.take(result, frame)
 
-    def _estimate(self, source: Any, selection: TopicSelection, *, pre: SessionPreprocessor, estimator: Estimator,
+    def _estimate(self, source: LogSource, selection: TopicSelection, *, pre: SessionPreprocessor, estimator: Estimator,
                   consumers: list[FrameConsumer], flags: dict[str, int],
                   prefetch: bool) -> tuple[dict[str, int], list[FrameResult]]:
         """The estimating pass: every frame in the window (its warm-up and overlap included) cropped and estimated;
