@@ -62,6 +62,33 @@ def only_hidden_left(folder: Path, outputs: list[str]) -> None:
         p.name for p in folder.iterdir())
 
 
+def only_whole_outputs_left(folder: Path, outputs: list[str]) -> None:
+    """After a kill: hidden temporary files, and of the outputs only whole ones — the replay renames each output
+    when it is complete, so a kill just after the annotated log's rename (the process still writing the report)
+    leaves that log, whole: it must read back with every frame, the JSON parse, the PNG decode."""
+    import json
+
+    from PIL import Image
+
+    from replay.sources import open_log
+
+    assert all(p.name.startswith(".") or p.name in outputs for p in folder.iterdir()), sorted(
+        p.name for p in folder.iterdir())
+    for name in outputs:
+        path = folder / name
+        if not path.exists():
+            continue
+        assert path.stat().st_size > 0, name
+        if name.endswith(".mcap"):
+            with open_log(path) as log:
+                assert log.topic("/virdo_est/state").count == 12, name
+        elif name.endswith(".json"):
+            assert json.loads(path.read_text())["frames"] == 12
+        elif name.endswith(".png"):
+            with Image.open(path) as im:
+                im.verify()
+
+
 def test_killed_simulate_and_replay_leave_no_output(tmp_path: Path) -> None:
     from replay.sources import open_log
 
@@ -84,7 +111,9 @@ def test_killed_simulate_and_replay_leave_no_output(tmp_path: Path) -> None:
     for spread in (0.2, 1.5):  # early in the writing, and later
         proc = start(*args, cwd=tmp_path)
         kill_while_writing(proc, hidden(out), spread_s=spread)
-        only_hidden_left(out, names)
+        only_whole_outputs_left(out, names)
+        for p in out.iterdir():  # the next replay starts from nothing
+            p.unlink()
     res = runner.invoke(main, args)
     assert res.exit_code == 0, res.output
     for n in names:

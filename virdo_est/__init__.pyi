@@ -3,11 +3,12 @@
 from .dataset import load_dataset as load_dataset
 from .estimator import Estimator as Estimator
 from .estimator import EstimatorConfig as EstimatorConfig
-from .estimator import ShapeEstimate as ShapeEstimate
 from .estimator import latent_prior_from_dataset as latent_prior_from_dataset
 from .model import ModelConfig as ModelConfig
 from .model import VirdoModel as VirdoModel
 from .model.io import load_model as load_model
 from .model.io import save_model as save_model
+from .records import EstimateStatus as EstimateStatus
+from .records import ShapeEstimate as ShapeEstimate
 
 __version__: str

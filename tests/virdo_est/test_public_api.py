@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PUBLIC = {
     "virdo_est": {
         "__version__", "load_model", "save_model", "VirdoModel", "ModelConfig", "load_dataset", "Estimator",
-        "EstimatorConfig", "ShapeEstimate", "latent_prior_from_dataset",
+        "EstimatorConfig", "ShapeEstimate", "EstimateStatus", "latent_prior_from_dataset",
     },
     "virdo_est.dataset": {
         "Box", "Material", "MATERIALS", "Tool", "BUILTIN_TOOLS", "build_tool", "cantilever_strip", "vertex_normals",
@@ -65,8 +65,10 @@ def test_importing_the_packages_imports_no_torch_until_a_name_needs_it() -> None
         "import virdo_est, virdo_est.dataset\n"
         "names = dir(virdo_est) + dir(virdo_est.dataset)\n"
         "before = 'torch' in sys.modules\n"
+        "virdo_est.ShapeEstimate, virdo_est.EstimateStatus\n"  # the per-frame records are torch-free
+        "records = 'torch' in sys.modules\n"
         "virdo_est.Estimator\n"
-        "print(json.dumps([before, 'torch' in sys.modules, len(names)]))\n"
+        "print(json.dumps([before or records, 'torch' in sys.modules, len(names)]))\n"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
