@@ -303,7 +303,26 @@ class ChunkCopyLogWriter(McapLogWriter):
         return int(self._w.copied_chunks)
 
 
-class Ros1BagWriter(_AtomicWriter):
+class _RosbagsWriter(_AtomicWriter):
+    """What the two rosbags writers share: their connections by index, ``close`` to finish or discard, and
+    ``write`` (rosbags keeps no publish time or sequence)."""
+
+    _conns: list[Any]
+    _w: Any  # rosbags.rosbag1.Writer or rosbags.rosbag2.Writer, made by _open
+
+    def _finish(self) -> None:
+        self._w.close()
+
+    def _discard(self) -> None:
+        self._w.close()
+
+    def write(
+        self, connection: int, log_time_ns: int, data: bytes, *, publish_time_ns: int | None = None, sequence: int = 0
+    ) -> None:
+        self._w.write(self._conns[connection], int(log_time_ns), data)
+
+
+class Ros1BagWriter(_RosbagsWriter):
     """A ROS 1 bag through ``rosbags.rosbag1.Writer`` (lz4 chunks unless ``compression == "none"``)."""
 
     def __init__(self, path: str | os.PathLike[str], *, compression: str = "none") -> None:
@@ -320,12 +339,6 @@ class Ros1BagWriter(_AtomicWriter):
         if self.compression != "none":
             self._w.set_compression(Writer.CompressionFormat.LZ4)
         self._w.open()
-
-    def _finish(self) -> None:
-        self._w.close()
-
-    def _discard(self) -> None:
-        self._w.close()
 
     def add_connection(
         self,
@@ -348,13 +361,8 @@ class Ros1BagWriter(_AtomicWriter):
         )
         return len(self._conns) - 1
 
-    def write(
-        self, connection: int, log_time_ns: int, data: bytes, *, publish_time_ns: int | None = None, sequence: int = 0
-    ) -> None:
-        self._w.write(self._conns[connection], int(log_time_ns), data)
 
-
-class Rosbag2Writer(_AtomicWriter):
+class Rosbag2Writer(_RosbagsWriter):
     """A rosbag2 folder through ``rosbags.rosbag2.Writer`` (version 9; ``storage`` "sqlite3" or "mcap")."""
 
     def __init__(self, path: str | os.PathLike[str], *, storage: str = "sqlite3") -> None:
@@ -370,12 +378,6 @@ class Rosbag2Writer(_AtomicWriter):
         plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
         self._w = Writer(self._tmp, version=9, storage_plugin=plugin)
         self._w.open()
-
-    def _finish(self) -> None:
-        self._w.close()
-
-    def _discard(self) -> None:
-        self._w.close()
 
     def add_connection(
         self,
@@ -393,11 +395,6 @@ class Rosbag2Writer(_AtomicWriter):
             raise ReplayError(f"topic {topic}: the rosbag2 writer takes its definitions from a typestore")
         self._conns.append(self._w.add_connection(topic, msgtype, typestore=_typestore(typestore, msgtype)))
         return len(self._conns) - 1
-
-    def write(
-        self, connection: int, log_time_ns: int, data: bytes, *, publish_time_ns: int | None = None, sequence: int = 0
-    ) -> None:
-        self._w.write(self._conns[connection], int(log_time_ns), data)
 
 
 def _typestore(ts: Typestore | None, msgtype: str) -> Typestore:
