@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -112,8 +113,11 @@ def test_killed_simulate_and_replay_leave_no_output(tmp_path: Path) -> None:
         proc = start(*args, cwd=tmp_path)
         kill_while_writing(proc, hidden(out), spread_s=spread)
         only_whole_outputs_left(out, names)
-        for p in out.iterdir():  # the next replay starts from nothing
-            p.unlink()
+        for p in out.iterdir():  # the next replay starts from nothing (a temporary can be a folder)
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
     res = runner.invoke(main, args)
     assert res.exit_code == 0, res.output
     for n in names:
