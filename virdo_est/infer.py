@@ -517,7 +517,9 @@ class _PatternCache:
     def __init__(self) -> None:
         # per span: (W, bl, mask, T (numel, d), t (numel,), updates since the last full product)
         self._state: dict[int, tuple[Tensor, Tensor, Tensor, Tensor, Tensor, int]] = {}
-        self._key: tuple[int, int] | None = None
+        # the (A, b) the state was made for, held (not their id()s: a freed tensor's id is reused by the next
+        # one, and the paper head makes a new b for every frame's force)
+        self._pre: tuple[Tensor, Tensor] | None = None
         self.rank_updates = 0  # span updates by flipped units, and full products (counts, for tests and benchmarks)
         self.full_products = 0
 
@@ -528,10 +530,9 @@ class _PatternCache:
         """Each MLP's output (numel_j,) at v (d,) and its Jacobian T_j (numel_j, d), for the stacked
         pre-activation map (A (Σ hid, d), b) — the same tensors from call to call (a new A or b drops the
         cache)."""
-        key = (id(A), id(b))
-        if key != self._key:
+        if self._pre is None or self._pre[0] is not A or self._pre[1] is not b:
             self._state.clear()
-            self._key = key
+            self._pre = (A, b)
         active = torch.addmv(b, A, v) > 0
         outs, tans = [], []
         for j, ((lo, hi), (W, bl)) in enumerate(zip(spans, lasts, strict=True)):

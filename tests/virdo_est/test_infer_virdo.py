@@ -300,7 +300,9 @@ def test_pattern_cache_follows_a_walk_of_the_code_through_many_relu_patterns(mod
     prev_active = None
     for step in range(80):
         c = c + rng.normal(0, 0.02 if step % 10 else 1.0, K)
-        u = U if step < 40 else -2.0 * U
+        # the force changes now and then (the linear head's folded layer changes) and, from step 60, every
+        # step: the paper head then makes a new b a frame, at the address the last one freed
+        u = U if step < 40 else -2.0 * U if step < 60 else (1.0 + 0.1 * (step % 3)) * U
         A, b = aff.pre_activation(u)
         lasts = aff.lasts_for(u)
         v = torch.as_tensor(c, dtype=torch.float32)
@@ -325,3 +327,22 @@ def test_pattern_cache_follows_a_walk_of_the_code_through_many_relu_patterns(mod
     assert full_seen >= 2  # and many
     if model.linear_head:  # (A, b) are the same for every force: the cache lived through the walk
         assert aff._pattern.rank_updates >= 10
+
+
+def test_pattern_cache_follows_a_new_force_every_frame(model: VirdoModel) -> None:
+    """Frame after frame, each with its own force, the previous frame's (A, b) dropped before the next is made (as
+    the estimator's problems are): θ_d through the cache equals the hyper-network's every time — the paper head
+    makes a new b for every force, which must drop the cached state (the cache holds the (A, b) it was made for
+    and compares identity: an id() could be reused by the next tensor once the last is freed)."""
+    aff = HyperAffine.of(model, 0)
+    rng = np.random.default_rng(3)
+    v = torch.as_tensor(rng.normal(0, 0.5, K), dtype=torch.float32)
+    for i in range(40):
+        u = U * (1.0 + 0.5 * (i % 4))
+        A, b = aff.pre_activation(u)
+        lasts = aff.lasts_for(u)
+        with torch.no_grad():
+            got = torch.cat([t.reshape(-1) for t in aff.theta_and_tangents(A, b, v, lasts)[0].tensors()])
+            want = torch.cat([t.reshape(-1) for t in aff.theta_at(A, b, v, lasts).tensors()])
+        assert torch.allclose(got, want, atol=1e-5 * float(want.abs().max())), i
+        del A, b, lasts, got, want
