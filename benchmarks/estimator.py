@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os as _os
 
+from _estimator_setup import model_dataset_objects  # benchmarks/_estimator_setup.py
 from _machine import cpu_model, speed_probe  # benchmarks/_machine.py
 
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the package does (virdo_est/__init__.py)
@@ -36,7 +37,6 @@ import argparse
 import json
 import os
 import platform
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -89,7 +89,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from virdo_est.dataset import load_dataset
     from virdo_est.estimator import (
         Estimator,
         EstimatorConfig,
@@ -99,17 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     from virdo_est.filter import FilterConfig
     from virdo_est.metrics import chamfer_distance
-    from virdo_est.model import load_model
     from virdo_est.sequences import ViewConfig, dataset_sequence
 
     torch.set_num_threads(args.threads)
-    model = load_model(None if args.model == "default" else args.model)
-    ds = load_dataset(args.dataset)
-    names = [o.name for o in ds.objects] if args.objects == "all" else args.objects.split(",")
-    names = [n for n in names if n in model.object_names]
-    if not names:
-        print("no object of the dataset is in the model", file=sys.stderr)
-        return 1
+    model, ds, names = model_dataset_objects(args.model, args.dataset, args.objects)
     base = EstimatorConfig() if args.points is None else EstimatorConfig(points=PointsConfig(max_points=args.points))
     if args.process_noise is not None:
         base = replace(base, filter=FilterConfig(process_noise=args.process_noise))

@@ -29,13 +29,13 @@ from __future__ import annotations
 
 import os as _os
 
+from _estimator_setup import model_dataset_objects  # benchmarks/_estimator_setup.py
 from _machine import cpu_model, speed_probe  # benchmarks/_machine.py
 
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import os
-import sys
 import time
 from typing import Any
 
@@ -79,21 +79,13 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from virdo_est.dataset import load_dataset
     from virdo_est.estimator import Estimator, EstimatorConfig, GuardConfig, SolverConfig
     from virdo_est.infer import LMConfig
     from virdo_est.metrics import chamfer_distance
-    from virdo_est.model import load_model
     from virdo_est.sequences import ViewConfig, dataset_sequence
 
     torch.set_num_threads(args.threads)
-    model = load_model(None if args.model == "default" else args.model)
-    ds = load_dataset(args.dataset)
-    names = [o.name for o in ds.objects] if args.objects == "all" else args.objects.split(",")
-    names = [n for n in names if n in model.object_names]
-    if not names:
-        print("no object of the dataset is in the model", file=sys.stderr)
-        return 1
+    model, ds, names = model_dataset_objects(args.model, args.dataset, args.objects)
     if args.record_range:
         model.record_force_range({model.object_index(n): np.array([b.reaction_N for b in ds.split("train", object=n)])
                                   for n in names})
