@@ -188,6 +188,7 @@ def decode_depth(msg: Any, *, topic: str, log_time_ns: int) -> DepthImage:
         raise LogReadError(
             f"topic {topic}: image data of {buf.size} bytes too short for {w}x{h} {enc} with step {step}"
         )
+    pixels: np.ndarray[tuple[int, int], np.dtype[Any]]
     if h == 0 or w == 0:
         pixels = np.zeros((h, w), dtype=dtype)
     elif step == row:
