@@ -49,7 +49,7 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
         "profile": profile,
         "epochs_run": res.epochs_run,
         "seconds": {k: round(v, 2) for k, v in res.seconds.items()},
-        "best_val_cd": {k: (v if math.isfinite(v) else None) for k, v in res.best_val_cd.items()},
+        "best_val": {k: (v if math.isfinite(v) else None) for k, v in res.best_val.items()},
         "stopped_early": res.stopped_early,
         "deform_head": res.config.model.deform_head,
         "warnings": list(res.warnings),
@@ -59,10 +59,11 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
         return
     click.echo(f"wrote {summary['model']}")
     for stage, n in res.epochs_run.items():
-        cd = res.best_val_cd.get(stage, math.nan)
-        cd_text = f"{cd:.3e}" if math.isfinite(cd) else "n/a"
-        click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation CD "
-                   f"{cd_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
+        best = res.best_val.get(stage, math.nan)
+        best_text = f"{best:.3e}" if math.isfinite(best) else "n/a"
+        metric = "CD" if stage == "nominal" or res.config.validation.deform_metric == "cd" else "surface error"
+        click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation {metric} "
+                   f"{best_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
     click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")
     for line in res.warnings:
         click.echo(f"  warning: {line}", err=True)

@@ -93,8 +93,15 @@ def test_smoke_training_reaches_stated_sdf_error(data: TrainingData) -> None:
     assert near < NEAR_TOL, near
     assert surface < SURFACE_TOL, surface
     assert surface < 0.5 * surface_no_d, (surface, surface_no_d)
-    assert math.isfinite(result.best_val_cd["nominal"])
-    assert result.best_val_cd["deform"] < 0.01
+    assert math.isfinite(result.best_val["nominal"])
+    assert result.best_val["deform"] < 0.01
+    # the deformation stage's validation metric (mean |s| on the validation scenes' true deformed surfaces)
+    # sees the deformation: the trained D gives less than half of what the same model gives without D (the
+    # reconstruction CD could not: its floor is the marching-cubes grid, coarser than these deformations)
+    cfg = smoke_config()
+    with_d = train_mod.validate(result.model, "deform", data, cfg, 0)
+    without_d = train_mod.validate(_without_deformation(result.model), "deform", data, cfg, 0)
+    assert with_d < 0.5 * without_d, (with_d, without_d)
     assert result.epochs_run == {"nominal": 600, "deform": 60}
     # O and α were frozen in stage 2: the object module equals the stage-1 result (checked via history CD)
     assert [r.stage for r in result.history].count("deform") == 60
@@ -204,7 +211,7 @@ def test_early_stop_on_validation_cd(data: TrainingData, monkeypatch: pytest.Mon
     # 3.97 is not 1 % better than 4.0; 3.5 is; then 3.6, 3.5, 3.49 fail → stop after the 7th epoch
     assert res.epochs_run["nominal"] == 7
     assert res.stopped_early["nominal"]
-    assert res.best_val_cd["nominal"] == 3.5
+    assert res.best_val["nominal"] == 3.5
     # the model keeps the weights of the best validation (epoch 4), not the last ones
     best, last = seen[3], seen[6]
     name = "object_hyper.nets.0.2.weight"
@@ -220,7 +227,7 @@ def test_loss_curves_and_output_paths(data: TrainingData, tmp_path: Path) -> Non
     lines = paths["csv"].read_text().splitlines()
     header = lines[0].split(",")
     assert header[:5] == ["stage", "epoch", "steps", "seconds", "loss"]
-    assert {"sdf", "inter", "normal", "chamfer", "correction", "val_cd"} <= set(header)
+    assert {"sdf", "inter", "normal", "chamfer", "correction", "val"} <= set(header)
     assert len(lines) == 1 + 4
     assert paths["png"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -320,7 +327,7 @@ def test_saved_trained_model_loads(data: TrainingData, tmp_path: Path) -> None:
     from virdo_est.model.io import save_model
 
     res = train(_small_data(data), config=_tiny(2), progress=False)
-    path = save_model(res.model, tmp_path / "t.safetensors", metadata={"best": res.best_val_cd["deform"]})
+    path = save_model(res.model, tmp_path / "t.safetensors", metadata={"best": res.best_val["deform"]})
     m = load_model(path)
     assert m.object_names == ["sphere", "box"]
     assert torch.equal(m.u_mean, res.model.u_mean)
@@ -386,3 +393,34 @@ def test_validation_cd_oracle_on_spheres() -> None:
     assert reconstruction_cd(lambda x: 1e-3 * (x.norm(dim=-1) - 0.5), truth, resolution=64, max_points=100,
                              rng=rng) == math.inf
 
+
+
+def test_a_small_dataset_gets_the_steps_and_validation_spacing_of_a_large_one(
+    data: TrainingData, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``min_steps`` raises the epoch cap of a stage with few scenes, ``val_every_steps`` spaces its validations
+    in optimiser steps: the cpu profile's deformation stage gives 8 scenes (2 steps an epoch) the 4500 steps and
+    the 300 steps between validations that 150 epochs of the built-in 120 scenes have."""
+    deform = TrainConfig.for_profile("cpu").deform
+    assert deform.schedule(120) == (150, 10)
+    assert deform.schedule(8) == (2250, 150)
+    assert deform.schedule(18) == (900, 60)  # 5 steps an epoch
+    quick = TrainConfig.for_profile("cpu", quick=True).deform
+    assert quick.schedule(8) == (quick.epochs, quick.val_every)
+    # the loop follows the schedule: 2 scenes at 1 per step (2 steps an epoch), 2 epochs but 6 steps → 3 epochs;
+    # validations at least 3 steps apart → every 2nd epoch (after 4 steps) and after the last
+    seen: list[tuple[str, int]] = []
+
+    def fake_validate(model: VirdoModel, stage: str, d: object, c: object, epoch: int) -> float:
+        seen.append((stage, epoch))
+        return 1.0
+
+    monkeypatch.setattr(loop_mod, "validate", fake_validate)
+    cfg = _tiny(2)
+    cfg = dataclasses.replace(cfg, deform=dataclasses.replace(cfg.deform, scenes_per_step=1, min_steps=6,
+                                                              val_every=1, val_every_steps=3))
+    small = dataclasses.replace(data, train=data.train[:2], val=[])
+    res = train(small, config=cfg, progress=False)
+    assert res.epochs_run["deform"] == 3
+    assert [e for s, e in seen if s == "deform"] == [1, 2]
+    assert sum(r.steps for r in res.history if r.stage == "deform") == 6

@@ -34,7 +34,7 @@ class _State:
     stage_seconds: float = 0.0
     finished: list[str] = field(default_factory=list)
     history: list[EpochRecord] = field(default_factory=list)
-    best_val_cd: dict[str, float] = field(default_factory=dict)
+    best_val: dict[str, float] = field(default_factory=dict)
     epochs_run: dict[str, int] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)
     stopped_early: dict[str, bool] = field(default_factory=dict)
@@ -47,7 +47,9 @@ def _state_to_json(state: _State) -> str:
 
 def _state_from_json(text: str) -> _State:
     d = json.loads(text)
-    d["history"] = [EpochRecord(**r) for r in d["history"]]
+    if "best_val_cd" in d:  # written before the validation metric was renamed
+        d["best_val"] = d.pop("best_val_cd")
+    d["history"] = [EpochRecord(**{("val" if k == "val_cd" else k): v for k, v in r.items()}) for r in d["history"]]
     return _State(**d)
 
 

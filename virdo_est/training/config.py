@@ -9,6 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from virdo_est.errors import ConfigError
 from virdo_est.model.config import ModelConfig, _build
 from virdo_est.model.losses import LossWeights
 
@@ -35,21 +36,43 @@ class StageConfig:
     points_per_scene: int = 4000
     """Query points drawn per scene and step (with replacement only if the scene has fewer); 0 = all."""
     val_every: int = 10
-    """Validate (Chamfer distance of the reconstruction) every this many epochs, and after the last."""
+    """Validate (the metric of :class:`ValidationConfig`) every this many epochs, and after the last."""
     patience: int = 0
-    """Stop after this many validations without improvement of the best CD (0 = never stop early)."""
+    """Stop after this many validations without improvement of the best (0 = never stop early)."""
     min_improvement: float = 0.01
     """A validation improves on the best only if it is lower by at least this fraction."""
     time_budget_s: float = 0.0
     """Stop the stage after the epoch that passes this many seconds (0 = no limit)."""
+    min_steps: int = 0
+    """Raise the epoch cap so that the stage may take at least this many optimiser steps (0 = ``epochs``
+    alone). An epoch of a small dataset is a few steps: 150 epochs of a user tool's 8 scenes are 300 steps,
+    of the built-in 120 scenes 4500."""
+    val_every_steps: int = 0
+    """Validate no more often than every this many optimiser steps (``val_every`` epochs at the least), so
+    that ``patience`` means the same amount of training on a small dataset as on a large one."""
+
+    def schedule(self, n_scenes: int) -> tuple[int, int]:
+        """(epoch cap, validate every this many epochs) for a stage of ``n_scenes`` scenes."""
+        steps_per_epoch = max(1, -(-n_scenes // max(1, self.scenes_per_step)))
+        epochs = max(self.epochs, -(-self.min_steps // steps_per_epoch))
+        every = max(self.val_every, -(-self.val_every_steps // steps_per_epoch))
+        return epochs, every
     losses: LossWeights = field(default_factory=LossWeights)
     """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
 
 
 @dataclass(frozen=True)
 class ValidationConfig:
-    """The validation metric: bidirectional mean-squared CD (normalised units²) between the marching-cubes
-    vertices of the predicted SDF on a ``resolution``³ grid over [−1, 1]³ and the true surface nodes."""
+    """The validation metric of early stopping. Nominal stage: bidirectional mean-squared CD (normalised
+    units²) between the marching-cubes vertices of the predicted SDF on a ``resolution``³ grid over [−1, 1]³
+    and the true surface nodes. Deformation stage: ``deform_metric``."""
+
+    deform_metric: str = "surface"
+    """``surface``: the mean |s(x)| of the deformed SDF at the scenes' true deformed surface nodes (normalised
+    units; 0 = every node on the predicted surface). ``cd``: the nominal stage's CD. The CD cannot see a
+    deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on a 25 cm
+    tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160 Adam
+    steps with the deformation a third learnt; the on-surface error falls as long as the fit improves."""
 
     resolution: int = 128
     """Grid points per axis (evaluated narrow-band; the built-in tools are ~0.02–0.08 thick, normalised)."""
@@ -57,6 +80,10 @@ class ValidationConfig:
     """At most this many validation scenes (spread evenly over the list)."""
     max_points: int = 4000
     """Subsample both clouds to at most this many points (seeded)."""
+
+    def __post_init__(self) -> None:
+        if self.deform_metric not in ("surface", "cd"):
+            raise ConfigError(f"validation.deform_metric must be 'surface' or 'cd', got {self.deform_metric!r}")
 
 
 def _nominal_stage() -> StageConfig:
@@ -88,7 +115,7 @@ class TrainConfig:
     checkpoint_every: int = 25
     """Write the resumable checkpoint every this many epochs (and at the end of each stage)."""
     validation: ValidationConfig = field(default_factory=ValidationConfig)
-    """The validation CD used for early stopping."""
+    """The validation metrics of early stopping."""
     unloaded_scenes: int = 0
     """Per object, this many unloaded scenes added to stage 2 (u = 0, the nominal shape's SDF as the deformed
     one, the contact set of one of the object's training BCs: zero load deforms nothing, wherever the
@@ -102,7 +129,11 @@ class TrainConfig:
         are far too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`; stage 1 takes 2 scenes ×
         3000 points per step (many small steps fit the nominal shapes faster than few large ones), stage 2
         4 scenes × 3000 points; each stage is capped in wall time (15 + 40 min) so 6 objects × 20 BCs train
-        in ≤ 60 min on 2 cores. ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
+        in ≤ 60 min on 2 cores. Stage 2 may take 4500 steps whatever the dataset's size (150 epochs of the
+        built-in dataset; a user tool's 8 scenes: 2250 epochs), validated every 300 steps at the most often on
+        the on-surface error (:class:`ValidationConfig`): with 150 epochs and the CD a user tool's stage 2 ended
+        after 160–300 steps, its deformation a third to a half learnt (on a three-tined fork's training loads,
+        with their own contact codes, 43 % error at the loaded tine's end against 11 % after 620 steps). ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
         ``quick``: ~1 minute in all (smoke runs).
         """
         model = ModelConfig.profile(profile)
@@ -114,12 +145,13 @@ class TrainConfig:
         nominal = StageConfig(epochs=2000, lr=1e-3, scenes_per_step=2, points_per_scene=3000, val_every=100,
                               patience=5, time_budget_s=900.0, losses=losses)
         deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
-                             patience=5, time_budget_s=2400.0, losses=losses)
+                             patience=5, time_budget_s=2400.0, losses=losses, min_steps=4500,
+                             val_every_steps=300)
         if quick:
             nominal = dataclasses.replace(nominal, epochs=150, val_every=50, points_per_scene=2000,
                                           time_budget_s=25.0)
             deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500,
-                                         time_budget_s=30.0)
+                                         time_budget_s=30.0, min_steps=0, val_every_steps=0)
         return cls(model=model, nominal=nominal, deform=deform,
                    validation=ValidationConfig(resolution=64 if quick else 128))
 

@@ -100,7 +100,7 @@ def train(
         resumed = (meta, tensors)
         final = STAGES[-1]
         if (final in state.finished and state.stage == final and not state.stopped_early.get(final, False)
-                and config.stage(final).epochs > state.epochs_run.get(final, 0)):
+                and config.stage(final).schedule(len(data.train))[0] > state.epochs_run.get(final, 0)):
             state.finished.remove(final)  # a finished run asked for more epochs: continue its last stage
 
     nominal_nodes = [s.surface_nodes for s in data.nominal]
@@ -112,6 +112,7 @@ def train(
             continue
         scenes = data.nominal if stage == "nominal" else data.train
         st = config.stage(stage)
+        max_epochs, val_every = st.schedule(len(scenes))
         optimizer = _make_optimizer(model, stage, config)
         best_state: dict[str, Tensor] | None = None
         if resumed is not None and state.stage == stage:
@@ -126,9 +127,9 @@ def train(
         object_trainable = stage == "nominal" or config.unfreeze_object
         model.train()
         stopped = False
-        bar = _progress(progress, total=st.epochs, initial=state.epoch, desc=f"stage {stage}")
+        bar = _progress(progress, total=max_epochs, initial=state.epoch, desc=f"stage {stage}")
         try:
-            while state.epoch < st.epochs:
+            while state.epoch < max_epochs:
                 epoch = state.epoch
                 t0 = time.perf_counter()
                 rng = np.random.default_rng([config.seed, STAGES.index(stage), epoch])
@@ -155,12 +156,12 @@ def train(
                         sums[k] = sums.get(k, 0.0) + float(v.detach())
                     sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
                 state.epoch += 1
-                val_cd = math.nan
-                last = state.epoch >= st.epochs
-                if state.epoch % st.val_every == 0 or last:
-                    val_cd = validate(model, stage, data, config, epoch)
-                    if val_cd < state.best * (1.0 - st.min_improvement):
-                        state.best, state.bad_validations = val_cd, 0
+                val = math.nan
+                last = state.epoch >= max_epochs
+                if state.epoch % val_every == 0 or last:
+                    val = validate(model, stage, data, config, epoch)
+                    if val < state.best * (1.0 - st.min_improvement):
+                        state.best, state.bad_validations = val, 0
                         best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
                     elif math.isfinite(state.best):  # no surface yet (CD = inf) does not use up patience
                         state.bad_validations += 1
@@ -168,12 +169,12 @@ def train(
                 state.stage_seconds += seconds
                 total = sums.pop("loss") / steps
                 record = EpochRecord(stage=stage, epoch=epoch, steps=steps, seconds=seconds, loss=total,
-                                     terms={k: v / steps for k, v in sums.items()}, val_cd=val_cd)
+                                     terms={k: v / steps for k, v in sums.items()}, val=val)
                 state.history.append(record)
                 if on_epoch is not None:
                     on_epoch(record)
                 bar.update(1)
-                bar.set_postfix(loss=f"{record.loss:.4g}", val_cd=f"{state.best:.3g}")
+                bar.set_postfix(loss=f"{record.loss:.4g}", val=f"{state.best:.3g}")
                 if st.patience and state.bad_validations >= st.patience:
                     stopped = True
                 if st.time_budget_s and state.stage_seconds >= st.time_budget_s:
@@ -186,7 +187,7 @@ def train(
             bar.close()
         if best_state is not None:
             model.load_state_dict(best_state)
-        state.best_val_cd[stage] = state.best
+        state.best_val[stage] = state.best
         state.epochs_run[stage] = state.epoch
         state.seconds[stage] = state.stage_seconds
         state.stopped_early[stage] = stopped
@@ -198,7 +199,7 @@ def train(
     for line in problems:  # the estimator's prior on c is then degenerate and the contact is ignored
         warnings.warn(f"training: {line}; the model ignores where the contact is (retrain with "
                       "contact_activation='leaky_relu' or another seed)", UserWarning, stacklevel=2)
-    return TrainResult(model=model, history=state.history, best_val_cd=dict(state.best_val_cd),
+    return TrainResult(model=model, history=state.history, best_val=dict(state.best_val),
                        epochs_run=dict(state.epochs_run), seconds=dict(state.seconds),
                        stopped_early=dict(state.stopped_early), config=config, warnings=tuple(problems))
 

@@ -27,16 +27,18 @@ from virdo_est.training.loop import train
 from virdo_est.training.results import EpochRecord, TrainResult
 
 
-def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: Path | None = None) -> None:
-    """Write the loss history as CSV (one row per epoch, a column per term) and optionally a PNG plot."""
+def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: Path | None = None, *,
+                      deform_metric: str = "surface") -> None:
+    """Write the loss history as CSV (one row per epoch, a column per term, ``val`` the validation metric) and
+    optionally a PNG plot (``deform_metric``: the deformation stage's validation metric, for its title)."""
     terms = sorted({k for r in history for k in r.terms})
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["stage", "epoch", "steps", "seconds", "loss", *terms, "val_cd"])
+    writer.writerow(["stage", "epoch", "steps", "seconds", "loss", *terms, "val"])
     for r in history:
         writer.writerow([r.stage, r.epoch, r.steps, f"{r.seconds:.4f}", f"{r.loss:.6g}",
                          *[f"{r.terms[t]:.6g}" if t in r.terms else "" for t in terms],
-                         "" if math.isnan(r.val_cd) else f"{r.val_cd:.6g}"])
+                         "" if math.isnan(r.val) else f"{r.val:.6g}"])
     atomic_write(csv_path, buf.getvalue())
     if png_path is None:
         return
@@ -50,7 +52,8 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
         rows = [r for r in history if r.stage == stage]
         ax, axv = axes[0][j], axes[1][j]
         ax.set_title(f"stage {stage}: loss terms")
-        axv.set_title(f"stage {stage}: validation CD (normalised²)")
+        metric = "on-surface |SDF|" if stage != "nominal" and deform_metric == "surface" else "CD (normalised²)"
+        axv.set_title(f"stage {stage}: validation {metric}")
         if rows:
             ep = [r.epoch for r in rows]
             ax.semilogy(ep, [max(r.loss, 1e-12) for r in rows], label="total", color="k")
@@ -59,7 +62,7 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
                 if any(v > 0 for v in vals if not math.isnan(v)):
                     ax.semilogy(ep, [max(v, 1e-12) for v in vals], label=t, lw=0.8)
             ax.legend(fontsize=7)
-            vv = [(r.epoch, r.val_cd) for r in rows if math.isfinite(r.val_cd)]
+            vv = [(r.epoch, r.val) for r in rows if math.isfinite(r.val)]
             if vv:
                 axv.semilogy(*zip(*vv, strict=True), marker="o")
         ax.set_xlabel("epoch")
@@ -108,7 +111,8 @@ def train_dataset(
     """Train on a dataset directory and write the model plus, next to it, the loss curves (CSV + PNG), the
     resolved config (JSON) and the checkpoint (see :func:`output_paths`).
 
-    epochs: overrides both stages' maximum epochs (``--epochs``); quick: the ~1-minute schedule;
+    epochs: overrides both stages' maximum epochs (``--epochs``; and their ``min_steps``); quick: the ~1-minute
+    schedule;
     minutes: the total wall-time budget of both stages (``--minutes``), split between them in the profile's
     proportion; head: the deformation head (``--head``: ``linear`` or ``paper``; None: ``linear``, or the
     given config's);
@@ -137,8 +141,8 @@ def train_dataset(
     if epochs is not None:
         if epochs < 1:
             raise ConfigError(f"--epochs must be >= 1, got {epochs}")
-        config = dataclasses.replace(config, nominal=dataclasses.replace(config.nominal, epochs=epochs),
-                                     deform=dataclasses.replace(config.deform, epochs=epochs))
+        config = dataclasses.replace(config, nominal=dataclasses.replace(config.nominal, epochs=epochs, min_steps=0),
+                                     deform=dataclasses.replace(config.deform, epochs=epochs, min_steps=0))
     paths = output_paths(out)
     if not str(paths["model"]).endswith(".safetensors"):
         raise ConfigError(f"--out must end in .safetensors, got {paths['model']}")
@@ -150,15 +154,15 @@ def train_dataset(
 
     def log(record: EpochRecord) -> None:
         history.append(record)
-        if record.epoch % 10 == 0 or not math.isnan(record.val_cd):
+        if record.epoch % 10 == 0 or not math.isnan(record.val):
             write_loss_curves(history, paths["csv"])
 
     result = train(data, config=config, checkpoint=paths["checkpoint"], resume=resume, progress=progress,
                    on_epoch=log)
-    write_loss_curves(result.history, paths["csv"], paths["png"])
+    write_loss_curves(result.history, paths["csv"], paths["png"], deform_metric=config.validation.deform_metric)
     summary = {
         "training": config.to_dict(),
-        "best_val_cd": {k: (v if math.isfinite(v) else None) for k, v in result.best_val_cd.items()},
+        "best_val": {k: (v if math.isfinite(v) else None) for k, v in result.best_val.items()},
         "epochs_run": result.epochs_run,
         "seconds": result.seconds,
         "dataset": str(Path(dataset)),

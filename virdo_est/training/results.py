@@ -12,7 +12,7 @@ from virdo_est.training.config import TrainConfig
 
 @dataclass(frozen=True)
 class EpochRecord:
-    """One row of the loss curves: means over the epoch's steps of every loss term; ``val_cd`` where
+    """One row of the loss curves: means over the epoch's steps of every loss term; ``val`` where
     validated (NaN otherwise), normalised units²."""
 
     stage: str
@@ -21,17 +21,18 @@ class EpochRecord:
     seconds: float
     loss: float
     terms: dict[str, float]
-    val_cd: float
+    val: float
 
 
 @dataclass(frozen=True)
 class TrainResult:
     """What :func:`train` returns: the trained model (best validated weights of each stage), the loss
-    history, the best validation CD per stage (normalised units²), epochs run and wall time per stage."""
+    history, the best validation metric per stage (see :class:`EpochRecord`), epochs run and wall time per
+    stage."""
 
     model: VirdoModel
     history: list[EpochRecord]
-    best_val_cd: dict[str, float]
+    best_val: dict[str, float]
     epochs_run: dict[str, int]
     seconds: dict[str, float]
     stopped_early: dict[str, bool]

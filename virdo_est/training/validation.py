@@ -74,7 +74,8 @@ def _deformed_fn(model: VirdoModel, theta_o: HypoParams, theta_d: HypoParams, x:
 
 
 def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainConfig, epoch: int) -> float:
-    """Mean validation CD of the stage's validation scenes (nominal shapes / held-out BCs, else train BCs)."""
+    """The stage's validation metric (see :class:`ValidationConfig`), mean over its validation scenes (nominal
+    shapes / held-out BCs, else train BCs)."""
     vc = config.validation
     rng = np.random.default_rng([config.seed, 7, STAGES.index(stage), epoch])
     model.eval()
@@ -87,13 +88,19 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     else:
-        for scene in _spread(data.val or data.train, vc.max_scenes):
+        scenes = data.val or data.train
+        # the on-surface error is one forward pass per scene: all of them (the CD meshes: a spread of a few)
+        for scene in (scenes if vc.deform_metric == "surface" else _spread(scenes, vc.max_scenes)):
             obj = [scene.object_index]
             with torch.no_grad():
                 theta_o = model.object_params(obj)
                 c = model.contact_feature(torch.from_numpy(np.asarray(scene.contact_points))[None])
                 u = torch.from_numpy(np.asarray(scene.reaction_N, np.float32))[None]
                 theta_d = model.deform_params(model.force_code(c, u), obj, u)
+                if vc.deform_metric == "surface":
+                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
+                    cds.append(float(model.sdf_deformed(x, theta_o, theta_d).abs().mean()))
+                    continue
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
