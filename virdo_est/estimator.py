@@ -63,6 +63,7 @@ from virdo_est.infer import (
     LMConfig,
     SolveResult,
     VirdoLatentProblem,
+    robust_weights,
 )
 from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
 from virdo_est.model.hyper import hypo_forward, hypo_forward_tangent
@@ -182,6 +183,15 @@ class SolverConfig:
     """The residual noise scale σ of the LM solve (its robust loss's unit) in metres, converted with the object's
     ``scale_m``; None: ``lm.noise_sigma`` (normalised units) as it is."""
 
+    cold_starts: Literal["training_codes", "prior_mean"] = "training_codes"
+    """Where a cold solve (the first frame, a re-anchor) starts. ``training_codes``: at whichever of the prior
+    mean and the object's training codes (``ObjectInfo.code_samples``, recorded by ``train``) explains the
+    frame's points best (lowest robust cost, one residual evaluation each), so that a tool with several ends
+    starts in the right end's basin; a model file without them starts at the prior mean. ``prior_mean``: always
+    there. Measured on a three-tined fork's session (``benchmarks/session_oracle.py``, cold solves to the whole
+    true surface): from the prior mean the solve ended in another tine's basin on some frames (69 % peak error
+    at a training load whose own code gives 15 %)."""
+
     reanchor_every: int | None = 10
     """Every this many warm-started frames, solve the frame cold as well (from the prior mean) and keep the
     result of lower cost: a warm start can hold the estimate in a worse local minimum after the load changes
@@ -201,6 +211,8 @@ class SolverConfig:
             raise ConfigError(f"solver config: noise_m must be > 0 metres or None, got {self.noise_m}")
         if self.warm_max_iterations is not None and self.warm_max_iterations < 1:
             raise ConfigError(f"solver config: warm_max_iterations must be >= 1, got {self.warm_max_iterations}")
+        if self.cold_starts not in ("training_codes", "prior_mean"):
+            raise ConfigError(f"solver config: cold_starts must be training_codes|prior_mean, got {self.cold_starts!r}")
         if self.method not in ("lm", "gauss_newton", "adam"):
             raise ConfigError(f"solver config: method must be lm|gauss_newton|adam, got {self.method!r}")
         if self.warm_start not in ("filter", "previous", "cold"):
@@ -504,6 +516,10 @@ class Estimator:
                 f"solver.prior_mean/prior_std must have 1 or {self.k} values, got {s.prior_mean}, {s.prior_std}"
             ) from None
         self._prior_c = LatentPrior.isotropic(mean.copy(), std.copy())
+        samples = self.info.code_samples
+        self._cold_codes = (np.asarray(samples, np.float64).reshape(-1, self.k)
+                            if samples is not None and s.cold_starts == "training_codes"
+                            and np.asarray(samples).shape[-1] == self.k else np.zeros((0, self.k)))
         g = self.config.guard
         lm = s.lm
         if s.noise_m is not None:  # the depth noise in metres → normalised SDF units of this object
@@ -643,11 +659,29 @@ class Estimator:
         if not due or not self._solver.cold_from_prior:
             return res
         self._since_cold = 0
-        cold = self._solver.solve(prob, init=prior.mean.copy())
+        cold = self._solver.solve(prob, init=self._cold_start(prob, prior))
         if cold.ok and (not res.ok or cold.cost < res.cost):
             return replace(cold, iterations=cold.iterations + res.iterations,
                            elapsed_s=cold.elapsed_s + res.elapsed_s, message="re-anchored from the prior mean")
         return replace(res, iterations=res.iterations + cold.iterations, elapsed_s=res.elapsed_s + cold.elapsed_s)
+
+    def _cold_start(self, prob: VirdoLatentProblem, prior: LatentPrior) -> np.ndarray:
+        """A cold solve's start (``SolverConfig.cold_starts``): the prior mean, or the training code (its force
+        part the prior's, when the force is estimated too) with the lowest robust cost on this frame."""
+        start = prior.mean.copy()
+        if len(self._cold_codes) == 0:
+            return start
+        lm = self.lm_config
+        best = math.inf
+        for code in (None, *self._cold_codes):
+            c = prior.mean.copy()
+            if code is not None:
+                c[: self.k] = code
+            _, rho = robust_weights(prob.evaluate(c) / lm.noise_sigma, lm.robust, lm.robust_scale)
+            cost = float(rho.sum()) + prior.cost(c)
+            if cost < best:
+                best, start = cost, c
+        return start
 
     def envelope_distance(self, c: np.ndarray) -> float:
         """Distance of a code c (k,) from the training codes' mean in their stds (each floored as
@@ -891,6 +925,8 @@ class Estimator:
                 free_weight=self.config.solver.free_space.weight, prior=prior, affine=self._affine,
             )
             t0 = time.perf_counter()
+            if not self._warm and self._solver.cold_from_prior:
+                init = self._cold_start(w.prob, prior)
             solver = self._warm_solver if self._warm else self._solver
             res = solver.solve(w.prob, init=init)
             if self._warm:

@@ -365,6 +365,47 @@ def test_a_failed_warm_solve_is_retried_cold_and_the_schedule_solves_cold(
     assert np.abs(got - truth).max() < 0.2
 
 
+def test_a_cold_solve_starts_at_the_training_code_that_fits_best(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the object's training codes in the model file, a cold solve starts at whichever of them (or the
+    prior mean) gives the frame's points the lowest robust cost: here the training code nearest the frame's
+    true code, far from the prior mean; with ``cold_starts="prior_mean"`` or without recorded codes it starts
+    at the prior mean."""
+    import dataclasses
+
+    m = make_model()
+    true_c = np.array([0.6, -0.5, 0.4, 0.7])
+    samples = np.stack([true_c + 0.02, -true_c, np.zeros(K), np.array([-0.6, 0.6, 0.6, -0.6])])
+    rng = np.random.default_rng(4)
+    seq = model_sequence(m, "ball", true_c[None], U[None], n_points=300, noise_sigma=1e-3, rng=rng)
+    frame = seq[0]
+    assert np.allclose(frame.truth_latent, true_c)
+    starts: list[np.ndarray] = []
+
+    def run(model: VirdoModel, cold_starts: str) -> None:
+        est = Estimator(model, object="ball", config=EstimatorConfig(
+            solver=SolverConfig(cold_starts=cold_starts), filter=FilterConfig(enabled=False)))  # type: ignore[arg-type]
+        real = est._solver.solve
+
+        def spy(problem, init=None):  # type: ignore[no-untyped-def]
+            starts.append(np.asarray(init, np.float64).copy())
+            return real(problem, init=init)
+
+        monkeypatch.setattr(est._solver, "solve", spy)
+        out = est.step(frame.points_m, frame.force_N, frame.t_ns)
+        assert out.status is EstimateStatus.OK
+
+    m.objects[0] = dataclasses.replace(m.objects[0], code_samples=samples)
+    run(m, "training_codes")
+    assert np.allclose(starts[-1], samples[0])
+    run(m, "prior_mean")
+    assert np.allclose(starts[-1], 0.0)  # this model file has no code statistics: the broad N(0, 2²) prior
+    m.objects[0] = dataclasses.replace(m.objects[0], code_samples=None)
+    run(m, "training_codes")
+    assert np.allclose(starts[-1], 0.0)
+    with pytest.raises(VirdoError, match="cold_starts"):
+        SolverConfig(cold_starts="random")  # type: ignore[arg-type]
+
+
 def test_the_reduced_mesh_bends_like_the_full_one() -> None:
     """The per-frame mesh (quadric decimation, long edges split again) of the shipped model's flattest tool, bent
     hard: within the sampling noise of the model's full mesh bent the same way, watertight, and smaller. (Quadric

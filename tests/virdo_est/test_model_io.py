@@ -172,8 +172,11 @@ def test_code_statistics_are_recorded_saved_and_become_the_estimators_prior(tmp_
         codes = np.stack([m.contact_feature(torch.as_tensor(q)[None])[0].double().numpy() for q in sets])
     assert np.allclose(m.objects[0].code_mean, codes.mean(0))
     assert np.allclose(m.objects[0].code_std, codes.std(0))
+    assert np.allclose(m.objects[0].code_samples, codes)  # the codes themselves: the cold solves' starts
     assert m.objects[1].code_mean is None
     m2 = load_model(save_model(m, tmp_path / "m.safetensors"))
+    assert np.array_equal(m2.objects[0].code_samples, m.objects[0].code_samples)
+    assert m2.objects[1].code_samples is None
     assert np.array_equal(m2.objects[0].code_mean, m.objects[0].code_mean)
     assert np.array_equal(m2.objects[0].code_std, m.objects[0].code_std)
     assert m2.objects[1].code_mean is None
@@ -208,4 +211,13 @@ def test_bad_code_statistics_are_refused(tmp_path: Path) -> None:
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(struct.pack("<Q", len(h)) + h + raw[8 + n :])
     with pytest.raises(ModelFileError, match="code_mean has 2 values"):
+        load_model(bad)
+    table[0]["code_mean"] = [0.1] * 4
+    table[0]["code_std"] = [0.1] * 4
+    table[0]["code_samples"] = [[0.1, 0.2, 0.3]]  # 3 values per code, k = 4
+    header["__metadata__"]["objects"] = json.dumps(table)
+    h = json.dumps(header).encode()
+    h += b" " * (-len(h) % 8)
+    bad.write_bytes(struct.pack("<Q", len(h)) + h + raw[8 + n :])
+    with pytest.raises(ModelFileError, match="code_samples have 3 values"):
         load_model(bad)

@@ -5,10 +5,10 @@ loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32
 ``objects.<i>.mesh_faces`` (F, 3) int32. Metadata (all strings): ``format`` = ``virdo-est-model``,
 ``format_version`` = :data:`FORMAT_VERSION`, ``config`` (ModelConfig JSON), ``objects`` (JSON list of
 ``{"name", "center_m", "scale_m"}``, plus where known ``"code_mean"`` and ``"code_std"`` (the statistics of
-the object's training contact features, the estimator's default prior on c), ``"fixture_box_m"`` (the box the
+the object's training contact features, the estimator's default prior on c), ``"code_samples"`` (those
+features themselves, (n, k) as a list of lists: the estimator's cold starts), ``"fixture_box_m"`` (the box the
 gripper clamps) and ``"reaction_lo_N"``, ``"reaction_hi_N"``, ``"reaction_max_N"`` (the training reactions'
-range)) and ``user`` (JSON of the
-caller's ``metadata``).
+range)) and ``user`` (JSON of the caller's ``metadata``).
 
 Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
 is built, and every problem raises :class:`ModelFileError` with one line naming the file.
@@ -75,6 +75,8 @@ def save_model(
         if obj.code_mean is not None and obj.code_std is not None:
             entry["code_mean"] = [float(v) for v in obj.code_mean]
             entry["code_std"] = [float(v) for v in obj.code_std]
+        if obj.code_samples is not None:
+            entry["code_samples"] = [[float(v) for v in row] for row in obj.code_samples]
         if obj.fixture_box_m is not None:
             entry["fixture_box_m"] = [float(v) for v in obj.fixture_box_m]
         if obj.reaction_lo_N is not None and obj.reaction_hi_N is not None:
@@ -155,6 +157,8 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
                 reaction_lo_N=_opt_array(entry, "reaction_lo_N"),
                 reaction_hi_N=_opt_array(entry, "reaction_hi_N"),
                 reaction_max_N=None if entry.get("reaction_max_N") is None else float(entry["reaction_max_N"]),
+                code_samples=None if entry.get("code_samples") is None else np.asarray(entry["code_samples"],
+                                                                                       np.float64),
             ))
         except KeyError as exc:
             raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None

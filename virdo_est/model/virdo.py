@@ -46,6 +46,8 @@ class ObjectInfo:
     ``[fixture]`` or the built-in recipe); replay excludes it from the object cloud. reaction_lo_N /
     reaction_hi_N (3,) float64 or None: per-axis range of the fixture reactions u over the object's training
     scenes, newtons, object frame; reaction_max_N: the largest |u| there (the estimator flags forces outside).
+    code_samples (n, k) float64 or None: the contact features c of the object's training BCs themselves (the
+    estimator's candidate starts of a cold solve; None in files written before they were recorded).
     """
 
     name: str
@@ -59,6 +61,7 @@ class ObjectInfo:
     reaction_lo_N: np.ndarray | None = None  # noqa: N815 (unit suffix)
     reaction_hi_N: np.ndarray | None = None  # noqa: N815 (unit suffix)
     reaction_max_N: float | None = None  # noqa: N815 (unit suffix)
+    code_samples: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         center = np.asarray(self.center_m, dtype=np.float64)
@@ -90,6 +93,14 @@ class ObjectInfo:
                 raise ConfigError(f"object {self.name!r}: code_mean/code_std must be finite, of one length, std >= 0")
             object.__setattr__(self, "code_mean", m)
             object.__setattr__(self, "code_std", sd)
+        if self.code_samples is not None:
+            cs = np.asarray(self.code_samples, dtype=np.float64)
+            if cs.ndim != 2 or cs.shape[0] == 0 or not np.all(np.isfinite(cs)):
+                raise ConfigError(f"object {self.name!r}: code_samples must be a finite non-empty (n, k) array")
+            if self.code_mean is not None and cs.shape[1] != len(self.code_mean):
+                raise ConfigError(f"object {self.name!r}: code_samples have {cs.shape[1]} values, code_mean "
+                                  f"{len(self.code_mean)}")
+            object.__setattr__(self, "code_samples", cs)
         if self.fixture_box_m is not None:
             box = np.asarray(self.fixture_box_m, dtype=np.float64).reshape(-1)
             if box.shape != (6,) or not np.all(np.isfinite(box)) or not np.all(box[3:] > box[:3]):
@@ -227,7 +238,7 @@ class VirdoModel(nn.Module):
     def record_code_statistics(self, contact_sets: dict[int, list[np.ndarray]]) -> None:
         """Set each listed object's ``code_mean`` / ``code_std``: the mean and std of c = contact_feature(Q) over
         its training contact sets ``{object index: [(Mc, 3) float32 normalised, …]}`` (the estimator's default
-        prior on c). Objects not listed keep theirs."""
+        prior on c), and ``code_samples``, the codes themselves. Objects not listed keep theirs."""
         k = self.config.contact_dim
         for idx, sets in contact_sets.items():
             if not sets:
@@ -240,7 +251,7 @@ class VirdoModel(nn.Module):
             if codes.shape[1] != k:
                 raise ConfigError(f"contact features have {codes.shape[1]} values, the model's k is {k}")
             self.objects[idx] = replace(
-                self.objects[idx], code_mean=codes.mean(axis=0), code_std=codes.std(axis=0)
+                self.objects[idx], code_mean=codes.mean(axis=0), code_std=codes.std(axis=0), code_samples=codes
             )
 
     def record_force_range(self, reactions: dict[int, np.ndarray]) -> None:
