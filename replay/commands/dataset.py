@@ -41,6 +41,9 @@ def command() -> None:
     show_default=True,
     help="Material model of the solve (nonlinear is slow: minutes per BC).",
 )
+@click.option("--blends", type=click.IntRange(min=0, max=8), default=2, show_default=True,
+              help="Your tool: load cases shared between each pair of nearby training loads of one kind "
+                   "(exact by linearity); 0 = the spec's loads only.")
 def make(
     out: Path,
     objects: str | None,
@@ -51,6 +54,7 @@ def make(
     quick: bool,
     workers: int,
     nonlinear: str,
+    blends: int,
 ) -> None:
     """Build (or resume) the dataset directory OUT."""
     from tqdm import tqdm
@@ -71,6 +75,7 @@ def make(
         nonlinear=nonlinear,
         mesh_file=None if mesh_file is None else str(mesh_file),
         spec_file=None if spec_file is None else str(spec_file),
+        blends=blends,
     )
     bar = tqdm(total=None, unit="bc", desc="dataset", dynamic_ncols=True)
 
@@ -85,7 +90,9 @@ def make(
     finally:
         bar.close()
     n_test = sum(b.split == "test" for b in ds.bcs)
-    click.echo(f"{out}: {len(ds.objects)} object(s), {len(ds.bcs)} BCs ({n_test} test)")
+    n_blend = sum("blend_of" in b.meta for b in ds.bcs)
+    blended = f", {n_blend} blended from the spec's loads" if n_blend else ""
+    click.echo(f"{out}: {len(ds.objects)} object(s), {len(ds.bcs)} BCs ({n_test} test{blended})")
 
 
 @command.command(name="show")
@@ -112,7 +119,8 @@ def show(path: Path, as_json: bool, png: Path | None) -> None:
     for o in object_summary(ds):
         click.echo(
             f"{o['name']}: {o['material']['name']} (E {o['material']['E_Pa']:.3g} Pa, nu {o['material']['nu']}), "
-            f"{o['bcs']} BCs ({o['test_bcs']} test), max deflection {1000 * o['max_deflection_m']:.1f} mm"
+            f"{o['bcs']} BCs ({o['test_bcs']} test, {o['blended_bcs']} blended), "
+            f"max deflection {1000 * o['max_deflection_m']:.1f} mm"
         )
     click.echo(f"{'object':<16}{'bc':>4} {'split':<6}{'load_N':>28}{'reaction_N':>28}{'max_defl_mm':>12}")
     for r in rows:

@@ -250,7 +250,7 @@ def user_tool_and_cases(cfg: SessionConfig) -> tuple[Any, list[LoadCase]]:
         S = tool.surface_vertices_m.shape[0]
         cases = []
         for b in ds.bcs:
-            if b.object != entry.name:
+            if b.object != entry.name or "blend_of" in b.meta:  # a blend is two of the spec's cases at once
                 continue
             with np.load(b.path, allow_pickle=False) as z:
                 if "contact_ids" not in z.files:

@@ -234,6 +234,7 @@ def test_cli_mesh_spec_and_dataset_routes(tools: dict[str, UserTool], tmp_path: 
         (["--mesh", str(tool.mesh)], "--spec"),
         (["--mesh", str(tool.mesh), "--spec", str(tool.spec), "--object", "x"], "--object"),
         (["--dataset", str(data), "--object", "nope"], "nope"),
+        (["--dataset", str(data), "--loads", "8"], "no load case 8"),  # BC 8 is a blend of two of the spec's loads
         (["--dataset", str(data), "--mesh-size", "0.004"], "--mesh-size"),
         (["--mesh", str(tool.mesh), "--spec", str(tool.spec), "--loads", "0,99"], "99"),
     ):

@@ -178,3 +178,65 @@ def test_spec_solver_selects_the_nonlinear_model(tmp_path: Path) -> None:
     linear = 0.015 * free**3 / (3 * 2.0e6 * W * T**3 / 12)
     assert 0.5 * linear < disp[tip, 2].mean() < 0.95 * linear  # α = P L²/EI ≈ 1.0: elastica gives 0.90 of linear
     assert disp[tip, 0].mean() < -0.02 * free  # the tip moves back towards the clamp
+
+
+BLEND_SPEC = """
+name = "strip"
+[material]
+E = 2.0e9
+nu = 0.3
+density = 1000.0
+[fixture]
+box = [-0.001, -0.1, -0.1, 0.02, 0.1, 0.1]
+[[load]]
+box = [0.135, -0.1, -0.1, 0.1505, 0.1, -0.0015]
+force = [0.0, 0.0, 1.0]
+[[load]]
+box = [0.08, -0.1, -0.1, 0.095, 0.1, -0.0015]
+force = [0.1, 0.0, 1.5]
+[[load]]
+box = [0.11, -0.1, 0.0015, 0.125, 0.1, 0.1]
+force = [0.0, 0.0, -1.0]
+[[load]]
+box = [0.10, -0.1, -0.1, 0.12, 0.1, -0.0015]
+force = [0.0, 0.0, 0.8]
+split = "test"
+[mesh]
+size = 0.006
+"""
+
+
+def test_blended_load_cases_are_the_weighted_sums_of_two_spec_loads(tmp_path: Path) -> None:
+    """A blend shares a force between two training patches of one kind; by linearity its deformation is the
+    weighted sum of the two loads' deformations (checked against the spec loads' own solves). Pairs: the two
+    upward training loads only (the downward one is of another kind, the test load stays unseen)."""
+    spec = tmp_path / "strip.toml"
+    spec.write_text(BLEND_SPEC)
+    mesh = _strip_stl(tmp_path / "strip.stl")
+    ds = make_dataset(tmp_path / "out", BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec),
+                                                      sdf=SdfConfig(n_points=500), blends=2))
+    assert [b.bc for b in ds.bcs] == [0, 1, 2, 3, 4, 5]
+    assert [b.split for b in ds.bcs] == ["train", "train", "train", "test", "train", "train"]
+    blends = [b for b in ds.bcs if "blend_of" in b.meta]
+    assert [(b.meta["blend_of"]["loads"], round(b.meta["blend_of"]["weight"], 6)) for b in blends] == [
+        ([0, 1], round(1 / 3, 6)), ([0, 1], round(2 / 3, 6))]
+    obj = ds.objects[0]
+    nom = obj.nominal()["surface_nodes"].astype(np.float64)
+    disp = {b.bc: b.arrays()["surface_nodes"].astype(np.float64) - nom for b in ds.bcs}
+    contacts = {b.bc: b.arrays()["contact_points"].shape[0] for b in ds.bcs}
+    for b in blends:
+        w = b.meta["blend_of"]["weight"]
+        np.testing.assert_allclose(b.load_N, w * ds.bcs[0].load_N + (1 - w) * ds.bcs[1].load_N, atol=1e-12)
+        # surface nodes are stored as float32 normalised coordinates (|x| <= ~0.5): 1e-6 is a few of their ulps
+        np.testing.assert_allclose(disp[b.bc], w * disp[0] + (1 - w) * disp[1], atol=1e-6)
+        assert contacts[b.bc] == contacts[0] + contacts[1]  # both patches (disjoint) are the contact
+    assert np.abs(disp[4]).max() > 0.01  # a real deflection (normalised units), not a trivial zero
+    # blends=0: the spec's loads only; a resumed build with other blends is refused by name
+    ds0 = make_dataset(tmp_path / "out0", BuildConfig(objects=(), workers=1, mesh_file=str(mesh),
+                                                       spec_file=str(spec), sdf=SdfConfig(n_points=500), blends=0))
+    assert [b.bc for b in ds0.bcs] == [0, 1, 2, 3]
+    with pytest.raises(DatasetError, match="blends"):
+        make_dataset(tmp_path / "out0", BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec),
+                                                    sdf=SdfConfig(n_points=500), blends=1))
+    with pytest.raises(DatasetError, match="blends"):
+        make_dataset(tmp_path / "o2", BuildConfig(objects=(), mesh_file=str(mesh), spec_file=str(spec), blends=-1))

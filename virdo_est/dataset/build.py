@@ -100,6 +100,9 @@ class BuildConfig:
     """A user's surface mesh (STL/OBJ/PLY) ..."""
     spec_file: str | None = None
     """... and its TOML spec (material, fixture, load cases)."""
+    blends: int = 2
+    """A user's tool: for each pair of its training loads of one kind (see :func:`blend_plan`), this many load
+    cases that share a force between the two patches (weights j/(blends+1)); 0 = the spec's loads only."""
 
     def resolved_mesh(self) -> MeshConfig:
         """The meshing settings after ``quick``."""
@@ -114,8 +117,8 @@ class BuildConfig:
         return set(range(3, self.bcs_per_object, 6))
 
     def fingerprint(self) -> dict[str, Any]:
-        """Settings that must match for a resumed build."""
-        return {
+        """Settings that must match for a resumed build (``blends`` only where there is a user's tool)."""
+        fp: dict[str, Any] = {
             "bcs_per_object": self.bcs_per_object,
             "seed": self.seed,
             "quick": self.quick,
@@ -124,6 +127,9 @@ class BuildConfig:
             "sdf": {k: v for k, v in dataclasses.asdict(self.resolved_sdf()).items() if k != "threads"},
             "plan": dataclasses.asdict(self.plan),
         }
+        if self.mesh_file is not None:
+            fp["blends"] = self.blends
+        return fp
 
 
 def _validate(config: BuildConfig) -> None:
@@ -136,6 +142,8 @@ def _validate(config: BuildConfig) -> None:
         raise DatasetError(f"bcs per object must be >= 1, got {config.bcs_per_object}")
     if config.workers < 1:
         raise DatasetError(f"workers must be >= 1, got {config.workers}")
+    if isinstance(config.blends, bool) or not isinstance(config.blends, int) or not 0 <= config.blends <= 8:
+        raise DatasetError(f"blends must be an integer from 0 to 8, got {config.blends!r}")
     if config.nonlinear not in ("linear", "neo-hookean", "svk"):
         raise DatasetError(f"nonlinear must be 'linear', 'neo-hookean' or 'svk', got {config.nonlinear!r}")
     if (config.mesh_file is None) != (config.spec_file is None):
@@ -312,6 +320,10 @@ class PlannedBC:
     """(3,) unit; for a user load case the force itself is given instead (``force_N``)."""
     target_deflection_m: float | None
     force_N: NDArray[np.float64] | None  # noqa: N815
+    parts: tuple[tuple[NDArray[np.int64], NDArray[np.float64]], ...] = ()
+    """A blended load case: (surface ids, force N) of each patch (``force_N`` is their sum); () otherwise."""
+    blend_of: tuple[int, int, float] | None = None
+    """A blended load case: (load a, load b, weight of a); None for a spec's or a built-in load."""
 
 
 def plan_builtin(tool: Tool, config: BuildConfig) -> list[PlannedBC]:
@@ -353,8 +365,47 @@ def plan_builtin(tool: Tool, config: BuildConfig) -> list[PlannedBC]:
     return plans
 
 
-def plan_user(tool: Tool, spec: Any) -> list[PlannedBC]:
-    """One BC per ``[[load]]`` of the spec: its box's free surface nodes, its force."""
+BLEND_MAX_ANGLE_DEG = 30.0
+"""Two training loads are of one kind (and get blended) when their forces are within this angle."""
+
+
+def blend_plan(spec: Any, blends: int) -> list[tuple[int, int, float]]:
+    """The blended load cases of a user's spec: (load a, load b, weight of a), in BC order after its loads.
+
+    A load shared between two patches is itself a load case, and with the linear model an exact one (the
+    response is the weighted sum of the two responses): what a recording shows whenever a contact spans two
+    of the spec's patches (an object under two tines) or moves from one to the next. Pairs: two *training*
+    loads (a held-out load stays unseen) with non-zero forces within :data:`BLEND_MAX_ANGLE_DEG` of each other
+    (one kind of load: pushes from one side) and boxes that do not overlap (an overlap is nearly one patch,
+    already a spec load); at most two pairs per training load, the nearest box centres first, so the count
+    grows linearly with the spec. Each pair gets ``blends`` cases, the force ``w F_a + (1 - w) F_b`` with
+    ``w = j / (blends + 1)``, ``w F_a`` on a's patch and the rest on b's. Depends on the spec alone."""
+    if blends <= 0:
+        return []
+    cos_max = float(np.cos(np.deg2rad(BLEND_MAX_ANGLE_DEG)))
+    train = [k for k, ld in enumerate(spec.loads) if ld.split == "train" and np.linalg.norm(ld.force_N) > 0]
+    n_train = sum(ld.split == "train" for ld in spec.loads)
+    cand: list[tuple[float, int, int]] = []
+    for i, a in enumerate(train):
+        for b in train[i + 1:]:
+            la, lb = spec.loads[a], spec.loads[b]
+            fa, fb = np.asarray(la.force_N, dtype=np.float64), np.asarray(lb.force_N, dtype=np.float64)
+            if fa @ fb < cos_max * np.linalg.norm(fa) * np.linalg.norm(fb):
+                continue
+            overlap = all(max(la.box.lo[d], lb.box.lo[d]) < min(la.box.hi[d], lb.box.hi[d]) for d in range(3))
+            if overlap:
+                continue
+            ca = 0.5 * (np.asarray(la.box.lo) + np.asarray(la.box.hi))
+            cb = 0.5 * (np.asarray(lb.box.lo) + np.asarray(lb.box.hi))
+            cand.append((float(np.linalg.norm(ca - cb)), a, b))
+    cand.sort()
+    pairs = [(a, b) for _, a, b in cand[: 2 * n_train]]
+    return [(a, b, j / (blends + 1)) for a, b in pairs for j in range(1, blends + 1)]
+
+
+def plan_user(tool: Tool, spec: Any, *, blends: int = 0) -> list[PlannedBC]:
+    """One BC per ``[[load]]`` of the spec (its box's free surface nodes, its force), then the blended cases of
+    :func:`blend_plan` (``blends`` per pair; training split)."""
     surf = tool.surface_vertices_m
     free = ~tool.fixture.contains(surf)
     plans = []
@@ -367,13 +418,22 @@ def plan_user(tool: Tool, spec: Any) -> list[PlannedBC]:
         f = np.asarray(ld.force_N, dtype=np.float64)
         norm = float(np.linalg.norm(f))
         plans.append(PlannedBC(k, ld.split, ids, surf[ids].mean(axis=0), f / max(norm, 1e-300), None, f))
+    for j, (a, b, w) in enumerate(blend_plan(spec, blends)):
+        pa, pb = plans[a], plans[b]
+        fa = w * np.asarray(pa.force_N, dtype=np.float64)
+        fb = (1.0 - w) * np.asarray(pb.force_N, dtype=np.float64)
+        f = fa + fb
+        ids = np.unique(np.concatenate([pa.surface_ids, pb.surface_ids]))
+        plans.append(PlannedBC(len(spec.loads) + j, "train", ids, w * pa.center_m + (1.0 - w) * pb.center_m,
+                               f / max(float(np.linalg.norm(f)), 1e-300), None, f,
+                               parts=((pa.surface_ids, fa), (pb.surface_ids, fb)), blend_of=(a, b, w)))
     return plans
 
 
 def _plans(job: _ObjectJob, tool: Tool) -> list[PlannedBC]:
     if job.source == "builtin":
         return plan_builtin(tool, job.config)
-    return plan_user(tool, _user_spec(job.config))
+    return plan_user(tool, _user_spec(job.config), blends=job.config.blends)
 
 
 # --- stage 2: solve -------------------------------------------------------------------------------
@@ -427,14 +487,11 @@ def _solve_one(
         assert plan.target_deflection_m is not None
         unit = model.solve_nodes(plan.surface_ids, plan.direction)
         force = plan.direction * (plan.target_deflection_m / unit.max_deflection_m)
+    loads = [Load(ids, f) for ids, f in plan.parts] if plan.parts else [Load(plan.surface_ids, force)]
     if solver[0] == "linear" or not np.any(force):
-        sol = model.solve_nodes(plan.surface_ids, force)
+        sol = model.solve_loads(loads)
     else:
-        sol = model.solve_nonlinear(
-            [Load(plan.surface_ids, force)],
-            model=solver[0],
-            steps=solver[1],
-        )
+        sol = model.solve_nonlinear(loads, model=solver[0], steps=solver[1])
     deformed = sol.deformed_surface_m
     arrays = _shape_arrays(
         deformed,
@@ -483,6 +540,8 @@ def _bc_record(job: _ObjectJob, plan: PlannedBC, scale: float) -> dict[str, Any]
         "solver": _solver(job)[0],
         "solve_time_s": solve_s,
         "equilibrium_error": eq,
+        **({} if plan.blend_of is None else {"blend_of": {"loads": list(plan.blend_of[:2]),
+                                                          "weight": plan.blend_of[2]}}),
     }
 
 
@@ -533,7 +592,7 @@ def make_dataset(
         jobs.append(_ObjectJob(spec.name, "user", str(root), config))
     _check_build_file(root, config)
     _remove_stale_temp_files(root, [j.name for j in jobs])
-    n_bcs = {j.name: (config.bcs_per_object if j.source == "builtin" else len(_user_spec(config).loads)) for j in jobs}
+    n_bcs = {j.name: (config.bcs_per_object if j.source == "builtin" else _n_user_bcs(config)) for j in jobs}
     total = sum(n_bcs.values())
     workers = min(config.workers, max(1, total))
     # chunks: one per object, split further when there are fewer objects than workers
@@ -612,6 +671,11 @@ def make_dataset(
     }
     write_json_atomic(root / MANIFEST, manifest)
     return load_dataset(root)
+
+
+def _n_user_bcs(config: BuildConfig) -> int:
+    spec = _user_spec(config)
+    return len(spec.loads) + len(blend_plan(spec, config.blends))
 
 
 def _remove_stale_temp_files(root: Path, names: list[str]) -> None:

@@ -38,7 +38,8 @@ def bc_summary(ds: Dataset) -> list[dict[str, Any]]:
 
 
 def object_summary(ds: Dataset) -> list[dict[str, Any]]:
-    """Per object: name, material, normalisation, mesh statistics, BC counts and max deflection."""
+    """Per object: name, material, normalisation, mesh statistics, BC counts (all, test, blended: loads shared
+    between two of a user spec's patches) and max deflection."""
     out = []
     for o in ds.objects:
         bcs = [b for b in ds.bcs if b.object == o.name]
@@ -52,6 +53,7 @@ def object_summary(ds: Dataset) -> list[dict[str, Any]]:
                 "mesh": o.meta.get("mesh"),
                 "bcs": len(bcs),
                 "test_bcs": sum(b.split == "test" for b in bcs),
+                "blended_bcs": sum("blend_of" in b.meta for b in bcs),
                 "max_deflection_m": max((b.max_deflection_m for b in bcs), default=0.0),
             }
         )
