@@ -6,7 +6,11 @@ emits the frame with:
 
 - ``wrench``: the raw F/T sample linearly interpolated at the stamp from the samples just before and after,
   each within ``tolerance_ns`` of it; when only one side lies within the tolerance, that sample is held; when
-  none does, ``wrench`` is None and ``stats.wrench_missing`` counts the frame.
+  none does, ``wrench`` is None and ``stats.wrench_missing`` counts the frame. With ``wrench_window_ns`` > 0,
+  the mean of the samples within half that window either side of the stamp instead (narrowed to stay
+  symmetric where the stream ends sooner), where there are at least two: a centred mean, no lag on a load that
+  changes linearly over the window, and the F/T noise divided by the square root of the samples averaged;
+  else the interpolation.
 - ``camera_info``: the latest intrinsics read so far.
 - ``transforms``: every TF record read since the previous frame, static ones first (feed them to a TF
   buffer and look up at ``stamp_ns``).
@@ -78,11 +82,16 @@ class FrameAligner:
         max_latency_ns: int = DEFAULT_MAX_LATENCY_NS,
         start_ns: int | None = None,
         stop_ns: int | None = None,
+        wrench_window_ns: int = 0,
     ) -> None:
         if time_source not in ("header", "log"):
             raise ReplayError(f"time source {time_source!r} is not 'header' or 'log'")
         if tolerance_ns < 0 or max_latency_ns < 0:
             raise ReplayError(f"tolerance_ns ({tolerance_ns}) and max_latency_ns ({max_latency_ns}) must be >= 0")
+        if not 0 <= wrench_window_ns <= 2 * tolerance_ns:
+            raise ReplayError(f"wrench_window_ns ({wrench_window_ns}) must be between 0 and twice tolerance_ns "
+                              f"({2 * tolerance_ns})")
+        self.wrench_half_window_ns = int(wrench_window_ns) // 2
         self.source = source
         self.selection = selection
         self.time_source = time_source
@@ -118,7 +127,7 @@ class FrameAligner:
             if now - d.log_time_ns > self.max_latency_ns + self.tolerance_ns:
                 return True
             s = self._t(d)
-            if sel.wrench is not None and (not w_t or w_t[-1] < s):
+            if sel.wrench is not None and (not w_t or w_t[-1] < s + self.wrench_half_window_ns):
                 return False
             if dynamic_tf and (tf_latest is None or tf_latest < s):
                 return False
@@ -190,6 +199,17 @@ class FrameAligner:
         stats.tf_after_last_frame = len(tf_buf)
 
     def _wrench_at(self, s: int, d: DepthImage, w_t: list[int], w_rec: list[WrenchStamped]) -> WrenchStamped | None:
+        half = min(self.wrench_half_window_ns, w_t[-1] - s, s - w_t[0]) if w_t else 0
+        if half > 0:  # symmetric about the stamp even at the stream's ends (a ramp's mean is its middle)
+            lo, hi = bisect.bisect_left(w_t, s - half), bisect.bisect_right(w_t, s + half)
+            if hi - lo >= 2:
+                src = w_rec[lo]
+                return WrenchStamped(
+                    topic=src.topic, log_time_ns=d.log_time_ns, header_stamp_ns=s, frame_id=src.frame_id,
+                    force=np.mean([r.force for r in w_rec[lo:hi]], axis=0).astype(np.float64),
+                    torque=np.mean([r.torque for r in w_rec[lo:hi]], axis=0).astype(np.float64),
+                    interpolated=True,
+                )
         tol = self.tolerance_ns
         i = bisect.bisect_left(w_t, s)
         before = i - 1 if i - 1 >= 0 and s - w_t[i - 1] <= tol else None
@@ -231,12 +251,14 @@ def frames(
     max_latency_ns: int = DEFAULT_MAX_LATENCY_NS,
     start_ns: int | None = None,
     stop_ns: int | None = None,
+    wrench_window_ns: int = 0,
 ) -> FrameAligner:
     """Aligned frames of ``source`` (an iterator; its ``.stats`` counts what was dropped).
 
     ``tolerance_ns``: the largest gap between a frame's stamp and a wrench sample used for it;
     ``max_latency_ns``: how far (in log time) past a depth image to wait for late samples;
-    ``start_ns``/``stop_ns``: the log-time window read. See the module docstring.
+    ``start_ns``/``stop_ns``: the log-time window read; ``wrench_window_ns``: average the F/T samples over this
+    window centred on the stamp (0: interpolate). See the module docstring.
     """
     return FrameAligner(
         source,
@@ -246,14 +268,16 @@ def frames(
         max_latency_ns=max_latency_ns,
         start_ns=start_ns,
         stop_ns=stop_ns,
+        wrench_window_ns=wrench_window_ns,
     )
 
 
 def first_frames(
-    source: LogSource, selection: TopicSelection, *, time_source: TimeSource = "header", max_frames: int | None = None
+    source: LogSource, selection: TopicSelection, *, time_source: TimeSource = "header", max_frames: int | None = None,
+    wrench_window_ns: int = 0,
 ) -> tuple[Iterator[Frame], AlignStats]:
     """:func:`frames`, stopped after ``max_frames`` (None: all), and the aligner's live counters."""
-    aligner = frames(source, selection, time_source=time_source)
+    aligner = frames(source, selection, time_source=time_source, wrench_window_ns=wrench_window_ns)
     out: Iterator[Frame] = aligner if max_frames is None else itertools.islice(aligner, max_frames)
     return out, aligner.stats
 

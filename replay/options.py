@@ -83,6 +83,12 @@ class ReplayOptions:
     """Show a progress bar on stderr."""
     deflection_scale_m: float | None = None
     """The deflection (m) shown in the outputs' top colour; None: 5 % of the tool's length."""
+    wrench_window_s: float = 0.02
+    """Each frame's wrench is the mean of the F/T samples within this window centred on its stamp (at least
+    two; else the samples either side interpolated): ten samples of a 500 Hz sensor, so a third of the noise of
+    one interpolated sample, and no lag on a load that changes linearly over 20 ms; shorter than a 30 Hz depth
+    frame's period, so no sample serves two frames. 0: interpolate (the F/T noise of one sample per frame, the
+    cause of most of the bend estimated at rest). At most 0.04 s (twice the aligner's tolerance)."""
     concurrent_write: bool = True
     """Write the outputs in a second process while the frames are estimated (with ``--smooth rts``, while the
     smoothed shapes are recomputed); False: in this process, after the estimation."""

@@ -621,7 +621,8 @@ class ReplaySession:
             t_read = time.perf_counter()
             times.start = t_read - self.wall0
             frames_iter, stats = first_frames(source, selection, time_source=opts.time_source,
-                                              max_frames=opts.max_frames)
+                                              max_frames=opts.max_frames,
+                                              wrench_window_ns=round(opts.wrench_window_s * 1e9))
             if prefetch:  # a core is free: a thread reads and decodes the next frames meanwhile (beside the
                 # writer process it only competed for the cores, no faster); closed below, before the log
                 frames_iter = reader = Prefetch(frames_iter, depth=4)

@@ -184,6 +184,34 @@ def test_interpolation_between_uneven_samples_and_hold_at_the_end() -> None:
     assert out[1].wrench.interpolated
 
 
+def test_a_wrench_window_averages_the_samples_around_the_stamp() -> None:
+    """A centred 20 ms window over 500 Hz samples: a linear ramp comes out exact (no lag), the noise of ten
+    averaged samples is about 1/√10 of one interpolated sample's; fewer than two samples in the window (the
+    log's end) fall back to interpolation / holding; a window wider than twice the tolerance is refused."""
+    ms = 1_000_000
+    rng = np.random.default_rng(0)
+    stamps = [100 * ms + 33 * ms * i for i in range(200)]
+    t_f = np.arange(0, stamps[-1] // ms + 3, 2)  # every 2 ms, up to just after the last frame
+    noise = rng.normal(0.0, 0.05, len(t_f))
+    recs: list[Record] = [_depth(s, s) for s in stamps]
+    recs += [_wrench(int(t) * ms, int(t) * ms, 0.001 * float(t) + float(n)) for t, n in zip(t_f, noise, strict=True)]
+    src = ListSource(recs)
+    ramp = 0.001 * np.array(stamps) / ms
+    interp = np.array([f.wrench.force[0] for f in frames(src, _select(src))])
+    out = list(frames(src, _select(src), wrench_window_ns=20 * ms))
+    mean = np.array([f.wrench.force[0] for f in out])
+    assert [f.stamp_ns for f in out] == stamps
+    clean = [_wrench(int(t) * ms, int(t) * ms, 0.001 * float(t)) for t in t_f]
+    src_clean = ListSource([_depth(s, s) for s in stamps] + clean)
+    np.testing.assert_allclose([f.wrench.force[0] for f in frames(src_clean, _select(src_clean),
+                                                                   wrench_window_ns=20 * ms)], ramp, atol=1e-12)
+    sd_interp, sd_mean = float(np.std(interp - ramp)), float(np.std(mean - ramp))
+    assert sd_interp > 0.04  # one sample's noise (0.05), as the interpolation between neighbours gives
+    assert sd_mean < 0.5 * sd_interp  # 11 samples in the window: ~0.015 expected
+    with pytest.raises(ReplayError, match="wrench_window_ns"):
+        frames(src, _select(src), tolerance_ns=5 * ms, wrench_window_ns=20 * ms)
+
+
 def test_memory_stays_bounded_over_a_long_stream() -> None:
     # 20 s of 1 kHz F/T with 30 Hz depth: the aligner keeps only a window of samples
     ms = 1_000_000
