@@ -222,7 +222,7 @@ def run_tool(name: str, out: Path, args: argparse.Namespace) -> dict[str, Any]:
         tool = (write_blade if name == "blade" else write_fork)(d / "tool")
         res["object"] = tool.name
         make = ["dataset", "make", str(data), "--mesh", str(tool.mesh), "--spec", str(tool.spec), "--workers",
-                str(args.workers)]
+                str(args.workers), *([] if args.blends is None else ["--blends", str(args.blends)])]
         sim_tool = ["--dataset", str(data)]
     if args.quick:
         make.append("--quick")
@@ -298,6 +298,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150, help="Depth frames of each session (30 Hz; >= 150).")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2, help="dataset make --workers.")
+    ap.add_argument("--blends", type=int, default=None, help="dataset make --blends (default: the command's).")
     ap.add_argument("--reuse", action="store_true", help="Keep a dataset / model already in --out.")
     args = ap.parse_args()
     tools = [t.strip() for t in args.tools.split(",") if t.strip()]
