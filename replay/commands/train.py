@@ -21,6 +21,9 @@ import click
 @click.option("--profile", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
               help="Network size and schedule: cpu (small, ≤ 60 min on 2 cores) or paper (the public sizes).")
 @click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
+@click.option("--steps", type=int, default=None,
+              help="Optimiser steps of the deformation stage, whatever the dataset's size (default: the "
+                   "profile's, 4500 for cpu; early stopping and the time budget still apply).")
 @click.option("--minutes", type=float, default=None,
               help="Total wall-time budget of both stages (default: the profile's, 55 min for cpu).")
 @click.option("--head", type=click.Choice(["paper", "linear"]), default="linear", show_default=True,
@@ -33,7 +36,8 @@ import click
 @click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes: float | None, head: str,
+def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: int | None, minutes: float | None,
+            head: str,
             unloaded: int | None, seed: int | None, resume: bool, quick: bool, as_json: bool,
             no_progress: bool) -> None:
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
@@ -41,7 +45,7 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, minutes:
 
     outputs = train_dataset(dataset, out, profile=profile, epochs=epochs, resume=resume, quick=quick,
                             progress=not (no_progress or as_json), minutes=minutes, head=head, unloaded=unloaded,
-                            seed=seed)
+                            seed=seed, steps=steps)
     res = outputs.result
     summary = {
         "model": str(outputs.paths["model"]),

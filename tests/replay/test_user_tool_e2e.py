@@ -33,9 +33,10 @@ def blade_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, s
                              "--workers", "1"])
     assert r.exit_code == 0, r.output
     model = tmp / "model.safetensors"
-    # the cpu schedule as it is: both stages stop early on their validation CD (~1 min on this one-tool dataset,
-    # 2 idle cores), so the model does not depend on the machine's speed as a time budget would
-    r = runner.invoke(main, ["train", str(data), "--out", str(model), "--no-progress"])
+    # the cpu schedule but for the deformation stage's length: 600 optimiser steps (the profile's 4500 take ~9 min
+    # here) rather than a time budget, so that the model does not depend on the machine's speed; ~2 min on this
+    # one-tool dataset (8 spec loads + 28 blended ones), 2 idle cores
+    r = runner.invoke(main, ["train", str(data), "--out", str(model), "--no-progress", "--steps", "600"])
     assert r.exit_code == 0, r.output
     return data, model, tool.name
 

@@ -54,6 +54,17 @@ def test_train_command_writes_model_and_side_files(fake_dataset: Path, tmp_path:
     assert json.loads(res2.output)["epochs_run"] == {"nominal": 2, "deform": 3}
 
 
+def test_train_steps_sets_the_deformation_stages_optimiser_steps(fake_dataset: Path, tmp_path: Path) -> None:
+    out = tmp_path / "s.safetensors"
+    res = CliRunner().invoke(main, ["train", str(fake_dataset), "--out", str(out), "--quick", "--steps", "7",
+                                    "--json"])
+    assert res.exit_code == 0, res.output
+    rows = [line.split(",") for line in (tmp_path / "s.losses.csv").read_text().splitlines()[1:]]
+    steps = [int(r[2]) for r in rows if r[0] == "deform"]
+    assert 7 <= sum(steps) < 7 + steps[0]  # whole epochs: the first that reaches 7 steps ends the stage
+    assert json.loads(res.output)["epochs_run"]["deform"] == len(steps)
+
+
 def test_train_command_errors_are_one_line(tmp_path: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(main, ["train", str(tmp_path / "missing"), "--out", str(tmp_path / "m.safetensors")])
@@ -68,3 +79,6 @@ def test_train_command_errors_are_one_line(tmp_path: Path) -> None:
     res = runner.invoke(main, ["train", str(tmp_path), "--out", str(tmp_path / "m.safetensors"), "--epochs", "0"])
     assert res.exit_code == 1
     assert "--epochs must be >= 1" in res.output
+    res = runner.invoke(main, ["train", str(tmp_path), "--out", str(tmp_path / "m.safetensors"), "--steps", "0"])
+    assert res.exit_code == 1
+    assert "--steps must be >= 1" in res.output

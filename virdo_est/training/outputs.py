@@ -107,6 +107,7 @@ def train_dataset(
     head: str | None = None,
     unloaded: int | None = None,
     seed: int | None = None,
+    steps: int | None = None,
 ) -> TrainOutputs:
     """Train on a dataset directory and write the model plus, next to it, the loss curves (CSV + PNG), the
     resolved config (JSON) and the checkpoint (see :func:`output_paths`).
@@ -116,7 +117,9 @@ def train_dataset(
     minutes: the total wall-time budget of both stages (``--minutes``), split between them in the profile's
     proportion; head: the deformation head (``--head``: ``linear`` or ``paper``; None: ``linear``, or the
     given config's);
-    unloaded: unloaded scenes per object (``--unloaded``; None: the config's); seed: the training seed.
+    unloaded: unloaded scenes per object (``--unloaded``; None: the config's); seed: the training seed;
+    steps: the deformation stage's optimiser steps (``--steps``: its epoch cap becomes what gives that many on
+    this dataset, validations at most every 300 steps or ``steps`` / 5; after ``epochs``).
     """
     if config is None:
         config = TrainConfig.for_profile(profile, quick=quick, head=head or "linear")
@@ -143,6 +146,12 @@ def train_dataset(
             raise ConfigError(f"--epochs must be >= 1, got {epochs}")
         config = dataclasses.replace(config, nominal=dataclasses.replace(config.nominal, epochs=epochs, min_steps=0),
                                      deform=dataclasses.replace(config.deform, epochs=epochs, min_steps=0))
+    if steps is not None:
+        if steps < 1:
+            raise ConfigError(f"--steps must be >= 1, got {steps}")
+        config = dataclasses.replace(config, deform=dataclasses.replace(
+            config.deform, epochs=1, min_steps=int(steps), val_every=1,
+            val_every_steps=min(300, max(1, int(steps) // 5))))
     paths = output_paths(out)
     if not str(paths["model"]).endswith(".safetensors"):
         raise ConfigError(f"--out must end in .safetensors, got {paths['model']}")
