@@ -133,7 +133,8 @@ class TrainConfig:
         built-in dataset; a user tool's 8 scenes: 2250 epochs), validated every 300 steps at the most often on
         the on-surface error (:class:`ValidationConfig`): with 150 epochs and the CD a user tool's stage 2 ended
         after 160–300 steps, its deformation a third to a half learnt (on a three-tined fork's training loads,
-        with their own contact codes, 43 % error at the loaded tine's end against 11 % after 620 steps). ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
+        with their own contact codes, 43 % error at the loaded tine's end against 11 % after 620 steps).
+        ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
         ``quick``: ~1 minute in all (smoke runs).
         """
         model = ModelConfig.profile(profile)
