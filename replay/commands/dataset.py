@@ -91,7 +91,8 @@ def make(
         bar.close()
     n_test = sum(b.split == "test" for b in ds.bcs)
     n_blend = sum("blend_of" in b.meta for b in ds.bcs)
-    blended = f", {n_blend} blended from the spec's loads" if n_blend else ""
+    n_val = sum(b.split == "val" for b in ds.bcs)
+    blended = f", {n_blend} blended from the spec's loads, {n_val} of them validation" if n_blend else ""
     click.echo(f"{out}: {len(ds.objects)} object(s), {len(ds.bcs)} BCs ({n_test} test{blended})")
 
 
@@ -119,7 +120,8 @@ def show(path: Path, as_json: bool, png: Path | None) -> None:
     for o in object_summary(ds):
         click.echo(
             f"{o['name']}: {o['material']['name']} (E {o['material']['E_Pa']:.3g} Pa, nu {o['material']['nu']}), "
-            f"{o['bcs']} BCs ({o['test_bcs']} test, {o['blended_bcs']} blended), "
+            f"{o['bcs']} BCs ({o['test_bcs']} test, {o['blended_bcs']} blended, {o['val_bcs']} of them "
+            "validation), "
             f"max deflection {1000 * o['max_deflection_m']:.1f} mm"
         )
     click.echo(f"{'object':<16}{'bc':>4} {'split':<6}{'load_N':>28}{'reaction_N':>28}{'max_defl_mm':>12}")

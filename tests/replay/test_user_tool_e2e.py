@@ -35,7 +35,7 @@ def blade_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, s
     model = tmp / "model.safetensors"
     # the cpu schedule but for the deformation stage's length: 600 optimiser steps (the profile's 4500 take ~9 min
     # here) rather than a time budget, so that the model does not depend on the machine's speed; ~2 min on this
-    # one-tool dataset (8 spec loads + 28 blended ones), 2 idle cores
+    # one-tool dataset (8 spec loads, 28 blended ones to train on and 14 to validate on), 2 idle cores
     r = runner.invoke(main, ["train", str(data), "--out", str(model), "--no-progress", "--steps", "600"])
     assert r.exit_code == 0, r.output
     return data, model, tool.name

@@ -215,22 +215,27 @@ def test_blended_load_cases_are_the_weighted_sums_of_two_spec_loads(tmp_path: Pa
     mesh = _strip_stl(tmp_path / "strip.stl")
     ds = make_dataset(tmp_path / "out", BuildConfig(objects=(), workers=1, mesh_file=str(mesh), spec_file=str(spec),
                                                       sdf=SdfConfig(n_points=500), blends=2))
-    assert [b.bc for b in ds.bcs] == [0, 1, 2, 3, 4, 5]
-    assert [b.split for b in ds.bcs] == ["train", "train", "train", "test", "train", "train"]
+    assert [b.bc for b in ds.bcs] == [0, 1, 2, 3, 4, 5, 6]
+    assert [b.split for b in ds.bcs] == ["train", "train", "train", "test", "train", "train", "val"]
     blends = [b for b in ds.bcs if "blend_of" in b.meta]
     assert [(b.meta["blend_of"]["loads"], round(b.meta["blend_of"]["weight"], 6)) for b in blends] == [
-        ([0, 1], round(1 / 3, 6)), ([0, 1], round(2 / 3, 6))]
+        ([0, 1], round(1 / 3, 6)), ([0, 1], round(2 / 3, 6)), ([0, 1], 0.5)]  # the last: the pair's validation
+    from virdo_est.training.data import training_data_from_dataset
+    td = training_data_from_dataset(ds)
+    assert [s.name for s in td.val] == ["strip/bc_006"]  # early stopping watches it; it is never trained on
+    assert "strip/bc_006" not in [s.name for s in td.train]
     obj = ds.objects[0]
     nom = obj.nominal()["surface_nodes"].astype(np.float64)
     disp = {b.bc: b.arrays()["surface_nodes"].astype(np.float64) - nom for b in ds.bcs}
     contacts = {b.bc: b.arrays()["contact_points"].shape[0] for b in ds.bcs}
-    for b in blends:
+    for b in blends[:2]:
         w = b.meta["blend_of"]["weight"]
         np.testing.assert_allclose(b.load_N, w * ds.bcs[0].load_N + (1 - w) * ds.bcs[1].load_N, atol=1e-12)
         # surface nodes are stored as float32 normalised coordinates (|x| <= ~0.5): 1e-6 is a few of their ulps
         np.testing.assert_allclose(disp[b.bc], w * disp[0] + (1 - w) * disp[1], atol=1e-6)
         assert contacts[b.bc] == contacts[0] + contacts[1]  # both patches (disjoint) are the contact
     assert np.abs(disp[4]).max() > 0.01  # a real deflection (normalised units), not a trivial zero
+    np.testing.assert_allclose(disp[6], 0.5 * disp[0] + 0.5 * disp[1], atol=1e-6)
     # blends=0: the spec's loads only; a resumed build with other blends is refused by name
     ds0 = make_dataset(tmp_path / "out0", BuildConfig(objects=(), workers=1, mesh_file=str(mesh),
                                                        spec_file=str(spec), sdf=SdfConfig(n_points=500), blends=0))

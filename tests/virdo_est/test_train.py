@@ -405,6 +405,7 @@ def test_a_small_dataset_gets_the_steps_and_validation_spacing_of_a_large_one(
     assert deform.schedule(120) == (150, 10)
     assert deform.schedule(8) == (2250, 150)
     assert deform.schedule(18) == (900, 60)  # 5 steps an epoch
+    assert deform.schedule(8, held_out=False) == (150, 150)  # no held-out scenes: the epoch cap alone
     quick = TrainConfig.for_profile("cpu", quick=True).deform
     assert quick.schedule(8) == (quick.epochs, quick.val_every)
     # the loop follows the schedule: 2 scenes at 1 per step (2 steps an epoch), 2 epochs but 6 steps → 3 epochs;
@@ -419,7 +420,7 @@ def test_a_small_dataset_gets_the_steps_and_validation_spacing_of_a_large_one(
     cfg = _tiny(2)
     cfg = dataclasses.replace(cfg, deform=dataclasses.replace(cfg.deform, scenes_per_step=1, min_steps=6,
                                                               val_every=1, val_every_steps=3))
-    small = dataclasses.replace(data, train=data.train[:2], val=[])
+    small = dataclasses.replace(data, train=data.train[:2], val=data.train[2:3])  # held out: min_steps applies
     res = train(small, config=cfg, progress=False)
     assert res.epochs_run["deform"] == 3
     assert [e for s, e in seen if s == "deform"] == [1, 2]

@@ -379,7 +379,8 @@ def blend_plan(spec: Any, blends: int) -> list[tuple[int, int, float]]:
     (one kind of load: pushes from one side) and boxes that do not overlap (an overlap is nearly one patch,
     already a spec load); at most two pairs per training load, the nearest box centres first, so the count
     grows linearly with the spec. Each pair gets ``blends`` cases, the force ``w F_a + (1 - w) F_b`` with
-    ``w = j / (blends + 1)``, ``w F_a`` on a's patch and the rest on b's. Depends on the spec alone."""
+    ``w = j / (blends + 1)``, ``w F_a`` on a's patch and the rest on b's. Depends on the spec alone.
+    (:func:`plan_user` adds one more per pair, split ``val``, at :func:`validation_weight`.)"""
     if blends <= 0:
         return []
     cos_max = float(np.cos(np.deg2rad(BLEND_MAX_ANGLE_DEG)))
@@ -403,9 +404,16 @@ def blend_plan(spec: Any, blends: int) -> list[tuple[int, int, float]]:
     return [(a, b, j / (blends + 1)) for a, b in pairs for j in range(1, blends + 1)]
 
 
+def validation_weight(blends: int) -> float:
+    """The weight of a pair's validation blend: midway between its two central training weights (½ for 2)."""
+    return ((blends + 1) // 2 + 0.5) / (blends + 1)
+
+
 def plan_user(tool: Tool, spec: Any, *, blends: int = 0) -> list[PlannedBC]:
     """One BC per ``[[load]]`` of the spec (its box's free surface nodes, its force), then the blended cases of
-    :func:`blend_plan` (``blends`` per pair; training split)."""
+    :func:`blend_plan` (``blends`` per pair; training split), then one validation blend per pair (split ``val``:
+    never trained on; early stopping of the deformation stage watches them, so that a small dataset is not
+    trained into a deformation field that only fits its own load cases)."""
     surf = tool.surface_vertices_m
     free = ~tool.fixture.contains(surf)
     plans = []
@@ -418,13 +426,17 @@ def plan_user(tool: Tool, spec: Any, *, blends: int = 0) -> list[PlannedBC]:
         f = np.asarray(ld.force_N, dtype=np.float64)
         norm = float(np.linalg.norm(f))
         plans.append(PlannedBC(k, ld.split, ids, surf[ids].mean(axis=0), f / max(norm, 1e-300), None, f))
-    for j, (a, b, w) in enumerate(blend_plan(spec, blends)):
+    train = blend_plan(spec, blends)
+    pairs = list(dict.fromkeys((a, b) for a, b, _ in train))
+    wv = validation_weight(blends)
+    cases = [(a, b, w, "train") for a, b, w in train] + [(a, b, wv, "val") for a, b in pairs]
+    for j, (a, b, w, split) in enumerate(cases):
         pa, pb = plans[a], plans[b]
         fa = w * np.asarray(pa.force_N, dtype=np.float64)
         fb = (1.0 - w) * np.asarray(pb.force_N, dtype=np.float64)
         f = fa + fb
         ids = np.unique(np.concatenate([pa.surface_ids, pb.surface_ids]))
-        plans.append(PlannedBC(len(spec.loads) + j, "train", ids, w * pa.center_m + (1.0 - w) * pb.center_m,
+        plans.append(PlannedBC(len(spec.loads) + j, split, ids, w * pa.center_m + (1.0 - w) * pb.center_m,
                                f / max(float(np.linalg.norm(f)), 1e-300), None, f,
                                parts=((pa.surface_ids, fa), (pb.surface_ids, fb)), blend_of=(a, b, w)))
     return plans
@@ -660,7 +672,7 @@ def make_dataset(
         "bcs": records,
         "split": {
             s: {e["name"]: [r["bc"] for r in records if r["object"] == e["name"] and r["split"] == s] for e in entries}
-            for s in ("train", "test")
+            for s in ("train", "test", "val")
         },
         "build": {
             **config.fingerprint(),
@@ -675,7 +687,8 @@ def make_dataset(
 
 def _n_user_bcs(config: BuildConfig) -> int:
     spec = _user_spec(config)
-    return len(spec.loads) + len(blend_plan(spec, config.blends))
+    train = blend_plan(spec, config.blends)
+    return len(spec.loads) + len(train) + len({(a, b) for a, b, _ in train})
 
 
 def _remove_stale_temp_files(root: Path, names: list[str]) -> None:

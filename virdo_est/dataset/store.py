@@ -32,8 +32,9 @@ max_deflection_m     ()          BC only, float64: max |displacement| over the s
 
 The manifest's ``objects`` entries carry ``name``, ``center_m`` (3,), ``scale_m`` (``scale_m`` = half the
 largest nominal bounding-box extent × 1.05), ``material`` {name, E_Pa, nu, density_kg_m3}, ``fixture_box_m``
-and mesh statistics; ``bcs`` entries carry ``object``, ``bc``, ``split`` ("train" | "test"), ``file``,
-``load_N``, ``reaction_N``, ``max_deflection_m``, ``contact_center_m`` and ``n_contact``.
+and mesh statistics; ``bcs`` entries carry ``object``, ``bc``, ``split`` ("train" | "test" | "val": a user
+tool's validation blends), ``file``, ``load_N``, ``reaction_N``, ``max_deflection_m``, ``contact_center_m`` and
+``n_contact`` (a blended case also ``blend_of`` {``loads``: [a, b], ``weight``: w of a}).
 """
 
 from __future__ import annotations
@@ -172,9 +173,9 @@ class Dataset:
         raise DatasetError(f"dataset {self.path} has no object {name!r}; it has {[o.name for o in self.objects]}")
 
     def split(self, split: str, *, object: str | None = None) -> list[BCEntry]:
-        """The BCs of one split ("train" | "test"), optionally of one object."""
-        if split not in ("train", "test"):
-            raise DatasetError(f"split must be 'train' or 'test', got {split!r}")
+        """The BCs of one split ("train" | "test" | "val": a user tool's validation blends), of one object too."""
+        if split not in ("train", "test", "val"):
+            raise DatasetError(f"split must be 'train', 'test' or 'val', got {split!r}")
         return [b for b in self.bcs if b.split == split and (object is None or b.object == object)]
 
 
@@ -227,8 +228,8 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
         for k, b in enumerate(manifest["bcs"]):
             if b["object"] not in names:
                 raise DatasetError(f"{mpath}: bcs[{k}] names an unknown object {b['object']!r}")
-            if b["split"] not in ("train", "test"):
-                raise DatasetError(f"{mpath}: bcs[{k}].split must be 'train' or 'test', got {b['split']!r}")
+            if b["split"] not in ("train", "test", "val"):
+                raise DatasetError(f"{mpath}: bcs[{k}].split must be 'train', 'test' or 'val', got {b['split']!r}")
             fpath = root / str(b["file"])
             if not fpath.is_file():
                 raise DatasetError(f"missing dataset file {fpath} (listed in {mpath})")

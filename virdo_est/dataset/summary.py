@@ -54,6 +54,7 @@ def object_summary(ds: Dataset) -> list[dict[str, Any]]:
                 "bcs": len(bcs),
                 "test_bcs": sum(b.split == "test" for b in bcs),
                 "blended_bcs": sum("blend_of" in b.meta for b in bcs),
+                "val_bcs": sum(b.split == "val" for b in bcs),
                 "max_deflection_m": max((b.max_deflection_m for b in bcs), default=0.0),
             }
         )

@@ -182,10 +182,11 @@ def training_data_from_dataset(
 ) -> TrainingData:
     """Adapter: a dataset directory (path) or a loaded ``virdo_est.dataset.Dataset`` → :class:`TrainingData`.
 
-    Train-split BCs become ``train`` scenes. ``val_split`` picks what early stopping of the deformation
-    stage watches: ``"train"`` (default) validates on (a spread of) the training BCs, so the test split stays
-    unseen until evaluation; ``"test"`` puts the test-split BCs in ``val`` (model selection then sees them,
-    which makes test metrics optimistic).
+    Train-split BCs become ``train`` scenes, ``val``-split BCs (a user tool's validation blends, never trained
+    on) ``val`` scenes: early stopping of the deformation stage watches them. ``val_split`` says what it watches
+    when there are none: ``"train"`` (default) the training BCs, so the test split stays unseen until
+    evaluation; ``"test"`` puts the test-split BCs in ``val`` too (model selection then sees them, which makes
+    test metrics optimistic).
     The object table takes ``center_m``/``scale_m`` from the manifest and the nominal mesh from
     ``nominal.npz`` (``mesh_vertices_m`` converted to the normalised frame, ``mesh_faces``).
     """
@@ -215,7 +216,7 @@ def training_data_from_dataset(
     for bc in dataset.bcs:
         if bc.object not in index:
             raise DatasetError(f"BC {bc.bc} names an unknown object {bc.object!r}")
-        if bc.split != "train" and val_split != "test":
+        if bc.split == "test" and val_split != "test":
             continue
         if bc.split == "train" and max_bcs_per_object is not None:
             if counts.get(bc.object, 0) >= max_bcs_per_object:

@@ -100,7 +100,8 @@ def train(
         resumed = (meta, tensors)
         final = STAGES[-1]
         if (final in state.finished and state.stage == final and not state.stopped_early.get(final, False)
-                and config.stage(final).schedule(len(data.train))[0] > state.epochs_run.get(final, 0)):
+                and config.stage(final).schedule(len(data.train), held_out=bool(data.val))[0]
+                > state.epochs_run.get(final, 0)):
             state.finished.remove(final)  # a finished run asked for more epochs: continue its last stage
 
     nominal_nodes = [s.surface_nodes for s in data.nominal]
@@ -112,7 +113,7 @@ def train(
             continue
         scenes = data.nominal if stage == "nominal" else data.train
         st = config.stage(stage)
-        max_epochs, val_every = st.schedule(len(scenes))
+        max_epochs, val_every = st.schedule(len(scenes), held_out=stage == "deform" and bool(data.val))
         optimizer = _make_optimizer(model, stage, config)
         best_state: dict[str, Tensor] | None = None
         if resumed is not None and state.stage == stage:

@@ -150,7 +150,7 @@ def train_dataset(
         if steps < 1:
             raise ConfigError(f"--steps must be >= 1, got {steps}")
         config = dataclasses.replace(config, deform=dataclasses.replace(
-            config.deform, epochs=1, min_steps=int(steps), val_every=1,
+            config.deform, epochs=1, min_steps=int(steps), min_steps_needs_held_out=False, val_every=1,
             val_every_steps=min(300, max(1, int(steps) // 5))))
     paths = output_paths(out)
     if not str(paths["model"]).endswith(".safetensors"):
