@@ -240,8 +240,18 @@ class ForceConfig:
     estimate_prior_std_N: float = 5.0  # noqa: N815 (unit suffix)
     """Joint estimate: std (N) of the Gaussian prior on u around the last measured force (or the model's
     mean training force before any measurement)."""
+    untrained_direction_rel: float | None = 0.05
+    """Drop the part of a measured force along directions the model was never trained on: those where the
+    training reactions' RMS (the model file's ``reaction_moment_N2``; without it, an axis whose training range is
+    nil) is below this fraction of the largest. The deformation there is whatever the network's initialisation
+    and training left (the linear head's J column along it is never fitted): on a blade whose loads all lie in
+    the x–z plane, F/T noise along y (0.02–0.05 N) gave a 70 % tip error, 17 % with it dropped. None: use the
+    force as measured."""
 
     def __post_init__(self) -> None:
+        if self.untrained_direction_rel is not None and not 0 < self.untrained_direction_rel < 1:
+            raise ConfigError(f"force config: untrained_direction_rel must be in (0, 1) or None, got "
+                              f"{self.untrained_direction_rel!r}")
         if self.missing not in ("hold", "estimate"):
             raise ConfigError(f"force config: missing must be hold|estimate, got {self.missing!r}")
         if not self.saturation_N > 0 or not self.estimate_prior_std_N > 0:
@@ -516,6 +526,8 @@ class Estimator:
                 f"solver.prior_mean/prior_std must have 1 or {self.k} values, got {s.prior_mean}, {s.prior_std}"
             ) from None
         self._prior_c = LatentPrior.isotropic(mean.copy(), std.copy())
+        self._force_projector = _trained_force_projector(self.info, self.config.force.untrained_direction_rel)
+        """(3, 3) projector onto the force directions the model was trained on, or None (all of them)."""
         samples = self.info.code_samples
         self._cold_codes = (np.asarray(samples, np.float64).reshape(-1, self.k)
                             if samples is not None and s.cold_starts == "training_codes"
@@ -620,6 +632,8 @@ class Estimator:
             if not np.all(np.isfinite(u)) or np.linalg.norm(u) > self.config.force.saturation_N:
                 u = None
         if u is not None:
+            if self._force_projector is not None:
+                u = self._force_projector @ u
             self._last_force = u
             return u, "measured"
         if self.config.force.missing == "estimate":
@@ -1163,6 +1177,25 @@ def _display_mesh(
     if len(v) >= len(vertices):  # no smaller than the model's own: keep that
         return vertices, faces
     return np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32)
+
+
+def _trained_force_projector(info: ObjectInfo, rel: float | None) -> np.ndarray | None:
+    """The projector onto the trained force directions of ``ForceConfig.untrained_direction_rel``, or None when
+    every direction was trained (or nothing is known, or the check is off)."""
+    if rel is None:
+        return None
+    if info.reaction_moment_N2 is not None:
+        w, v = np.linalg.eigh(np.asarray(info.reaction_moment_N2, np.float64))
+        keep = np.sqrt(np.maximum(w, 0.0)) >= rel * math.sqrt(max(float(w.max()), 0.0))
+    elif info.reaction_lo_N is not None and info.reaction_hi_N is not None:
+        extent = np.maximum(np.abs(info.reaction_lo_N), np.abs(info.reaction_hi_N))
+        v, keep = np.eye(3), extent >= rel * float(extent.max())
+    else:
+        return None
+    if keep.all() or not keep.any():
+        return None
+    basis = v[:, keep]
+    return np.asarray(basis @ basis.T)
 
 
 def latent_prior_from_dataset(

@@ -23,7 +23,7 @@ import click
 @click.option("--epochs", type=int, default=None, help="Maximum epochs of each stage (overrides the profile).")
 @click.option("--steps", type=int, default=None,
               help="Optimiser steps of the deformation stage, whatever the dataset's size (default: the "
-                   "profile's, 4500 for cpu; early stopping and the time budget still apply).")
+                   "profile's epochs; early stopping and the time budget still apply).")
 @click.option("--minutes", type=float, default=None,
               help="Total wall-time budget of both stages (default: the profile's, 55 min for cpu).")
 @click.option("--head", type=click.Choice(["paper", "linear"]), default="linear", show_default=True,

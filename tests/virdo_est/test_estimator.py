@@ -406,6 +406,33 @@ def test_a_cold_solve_starts_at_the_training_code_that_fits_best(monkeypatch: py
         SolverConfig(cold_starts="random")  # type: ignore[arg-type]
 
 
+def test_a_force_along_an_untrained_direction_is_dropped() -> None:
+    """Training reactions all in the x–z plane (a user's blade pushed up and along it): the y part of a measured
+    force (F/T noise) is dropped before the solve, from the model file's second moment of the reactions or,
+    without it, from a nil training range along y; loads trained in every direction are used as measured."""
+    import dataclasses
+
+    m = make_model()
+    rng = np.random.default_rng(5)
+    plane = np.stack([rng.uniform(-0.5, 0.5, 40), np.zeros(40), rng.uniform(0.2, 1.0, 40)], axis=1)
+    m.record_force_range({0: plane})
+    assert np.allclose(m.objects[0].reaction_moment_N2, plane.T @ plane / 40)
+    u = np.array([0.3, 0.04, 0.8])
+    frame = model_sequence(m, "ball", np.zeros((1, K)), u[None], n_points=200, noise_sigma=1e-3, rng=rng)[0]
+    used = Estimator(m, object="ball").step(frame.points_m, u, frame.t_ns).force_N
+    np.testing.assert_allclose(used, [0.3, 0.0, 0.8], atol=1e-12)
+    legacy = dataclasses.replace(m.objects[0], reaction_moment_N2=None)  # a file from before: the per-axis range
+    m.objects[0] = legacy
+    np.testing.assert_allclose(Estimator(m, object="ball").step(frame.points_m, u, frame.t_ns).force_N,
+                               [0.3, 0.0, 0.8], atol=1e-12)
+    off = EstimatorConfig(force=ForceConfig(untrained_direction_rel=None))
+    np.testing.assert_allclose(Estimator(m, object="ball", config=off).step(frame.points_m, u, frame.t_ns).force_N, u)
+    m.record_force_range({0: rng.normal(0, 1.0, (40, 3))})  # every direction trained: as measured
+    np.testing.assert_allclose(Estimator(m, object="ball").step(frame.points_m, u, frame.t_ns).force_N, u)
+    with pytest.raises(VirdoError, match="untrained_direction_rel"):
+        ForceConfig(untrained_direction_rel=1.5)
+
+
 def test_the_reduced_mesh_bends_like_the_full_one() -> None:
     """The per-frame mesh (quadric decimation, long edges split again) of the shipped model's flattest tool, bent
     hard: within the sampling noise of the model's full mesh bent the same way, watertight, and smaller. (Quadric

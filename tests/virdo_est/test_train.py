@@ -398,14 +398,15 @@ def test_validation_cd_oracle_on_spheres() -> None:
 def test_a_small_dataset_gets_the_steps_and_validation_spacing_of_a_large_one(
     data: TrainingData, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """``min_steps`` raises the epoch cap of a stage with few scenes, ``val_every_steps`` spaces its validations
-    in optimiser steps: the cpu profile's deformation stage gives 8 scenes (2 steps an epoch) the 4500 steps and
-    the 300 steps between validations that 150 epochs of the built-in 120 scenes have."""
+    """``min_steps`` raises the epoch cap of a stage with few scenes (where it has held-out validation scenes),
+    ``val_every_steps`` spaces its validations in optimiser steps: 4500 steps and 300 between validations give
+    8 scenes (2 steps an epoch) what 150 epochs of the built-in 120 scenes have."""
     deform = TrainConfig.for_profile("cpu").deform
     assert deform.schedule(120) == (150, 10)
     assert deform.schedule(8) == (2250, 150)
     assert deform.schedule(18) == (900, 60)  # 5 steps an epoch
     assert deform.schedule(8, held_out=False) == (150, 150)  # no held-out scenes: the epoch cap alone
+    assert deform.schedule(18, held_out=False) == (150, 60)
     quick = TrainConfig.for_profile("cpu", quick=True).deform
     assert quick.schedule(8) == (quick.epochs, quick.val_every)
     # the loop follows the schedule: 2 scenes at 1 per step (2 steps an epoch), 2 epochs but 6 steps → 3 epochs;

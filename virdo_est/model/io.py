@@ -7,8 +7,9 @@ loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32
 ``{"name", "center_m", "scale_m"}``, plus where known ``"code_mean"`` and ``"code_std"`` (the statistics of
 the object's training contact features, the estimator's default prior on c), ``"code_samples"`` (those
 features themselves, (n, k) as a list of lists: the estimator's cold starts), ``"fixture_box_m"`` (the box the
-gripper clamps) and ``"reaction_lo_N"``, ``"reaction_hi_N"``, ``"reaction_max_N"`` (the training reactions'
-range)) and ``user`` (JSON of the caller's ``metadata``).
+gripper clamps), ``"reaction_lo_N"``, ``"reaction_hi_N"``, ``"reaction_max_N"`` (the training reactions'
+range) and ``"reaction_moment_N2"`` (their 3×3 second moment: the trained force directions)) and ``user`` (JSON of
+the caller's ``metadata``).
 
 Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
 is built, and every problem raises :class:`ModelFileError` with one line naming the file.
@@ -84,6 +85,8 @@ def save_model(
             entry["reaction_hi_N"] = [float(v) for v in obj.reaction_hi_N]
         if obj.reaction_max_N is not None:
             entry["reaction_max_N"] = float(obj.reaction_max_N)
+        if obj.reaction_moment_N2 is not None:
+            entry["reaction_moment_N2"] = [[float(v) for v in row] for row in obj.reaction_moment_N2]
         table.append(entry)
     try:
         user = json.dumps(metadata or {}, sort_keys=True)
@@ -159,6 +162,7 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
                 reaction_max_N=None if entry.get("reaction_max_N") is None else float(entry["reaction_max_N"]),
                 code_samples=None if entry.get("code_samples") is None else np.asarray(entry["code_samples"],
                                                                                        np.float64),
+                reaction_moment_N2=_opt_array(entry, "reaction_moment_N2"),
             ))
         except KeyError as exc:
             raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None

@@ -48,6 +48,8 @@ class ObjectInfo:
     scenes, newtons, object frame; reaction_max_N: the largest |u| there (the estimator flags forces outside).
     code_samples (n, k) float64 or None: the contact features c of the object's training BCs themselves (the
     estimator's candidate starts of a cold solve; None in files written before they were recorded).
+    reaction_moment_N2 (3, 3) float64 or None: the training reactions' second moment (1/n) Σ u uᵀ, N²: the
+    force directions the model was trained on (the estimator drops a measured force's part along the others).
     """
 
     name: str
@@ -62,6 +64,7 @@ class ObjectInfo:
     reaction_hi_N: np.ndarray | None = None  # noqa: N815 (unit suffix)
     reaction_max_N: float | None = None  # noqa: N815 (unit suffix)
     code_samples: np.ndarray | None = None
+    reaction_moment_N2: np.ndarray | None = None  # noqa: N815 (unit suffix)
 
     def __post_init__(self) -> None:
         center = np.asarray(self.center_m, dtype=np.float64)
@@ -101,6 +104,11 @@ class ObjectInfo:
                 raise ConfigError(f"object {self.name!r}: code_samples have {cs.shape[1]} values, code_mean "
                                   f"{len(self.code_mean)}")
             object.__setattr__(self, "code_samples", cs)
+        if self.reaction_moment_N2 is not None:
+            mom = np.asarray(self.reaction_moment_N2, dtype=np.float64)
+            if mom.shape != (3, 3) or not np.all(np.isfinite(mom)) or not np.allclose(mom, mom.T):
+                raise ConfigError(f"object {self.name!r}: reaction_moment_N2 must be a finite symmetric 3x3 matrix")
+            object.__setattr__(self, "reaction_moment_N2", mom)
         if self.fixture_box_m is not None:
             box = np.asarray(self.fixture_box_m, dtype=np.float64).reshape(-1)
             if box.shape != (6,) or not np.all(np.isfinite(box)) or not np.all(box[3:] > box[:3]):
@@ -255,15 +263,16 @@ class VirdoModel(nn.Module):
             )
 
     def record_force_range(self, reactions: dict[int, np.ndarray]) -> None:
-        """Set each listed object's ``reaction_lo_N`` / ``reaction_hi_N`` / ``reaction_max_N`` from its training
-        reactions ``{object index: (n, 3) newtons}``. Objects not listed keep theirs."""
+        """Set each listed object's ``reaction_lo_N`` / ``reaction_hi_N`` / ``reaction_max_N`` /
+        ``reaction_moment_N2`` from its training reactions ``{object index: (n, 3) newtons}``. Objects not listed
+        keep theirs."""
         for idx, values in reactions.items():
             u = np.asarray(values, dtype=np.float64).reshape(-1, 3)
             if len(u) == 0:
                 continue
             self.objects[idx] = replace(
                 self.objects[idx], reaction_lo_N=u.min(axis=0), reaction_hi_N=u.max(axis=0),
-                reaction_max_N=float(np.linalg.norm(u, axis=1).max()),
+                reaction_max_N=float(np.linalg.norm(u, axis=1).max()), reaction_moment_N2=u.T @ u / len(u),
             )
 
     def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:

@@ -47,9 +47,7 @@ class StageConfig:
     """Raise the epoch cap so that the stage may take at least this many optimiser steps (0 = ``epochs``
     alone), where early stopping watches held-out scenes (a user tool's validation blends): an epoch of a small
     dataset is a few steps (150 epochs of a user tool's 18 scenes are 750 steps, of the built-in 120 scenes
-    4500), and only held-out scenes tell when more steps stop paying (without them, 4500 steps fitted a blade's
-    36 scenes to 0.05 mm and left a deformation field whose codes off the training ones bent it by 10 mm:
-    the replay's tip error went from 12 % to 150 %)."""
+    4500), and only held-out scenes tell when more steps stop paying."""
     min_steps_needs_held_out: bool = True
     """``min_steps`` applies only where the stage has held-out validation scenes (False: always; ``--steps``)."""
     val_every_steps: int = 0
@@ -138,12 +136,12 @@ class TrainConfig:
         are far too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`; stage 1 takes 2 scenes ×
         3000 points per step (many small steps fit the nominal shapes faster than few large ones), stage 2
         4 scenes × 3000 points; each stage is capped in wall time (15 + 40 min) so 6 objects × 20 BCs train
-        in ≤ 60 min on 2 cores. Stage 2 may take 4500 steps whatever the dataset's size where it has held-out
-        validation scenes (150 epochs of the built-in dataset; a user tool's 18 scenes: 900 epochs), validated
-        every 300 steps at the most often on the on-surface error (:class:`ValidationConfig`): with 150 epochs
-        and the CD a user tool's stage 2 ended
-        after 160–300 steps, its deformation a third to a half learnt (on a three-tined fork's training loads,
-        with their own contact codes, 43 % error at the loaded tine's end against 11 % after 620 steps).
+        in ≤ 60 min on 2 cores. Stage 2 is validated every 300 steps at the most often, on the on-surface error
+        (:class:`ValidationConfig`): with the CD a user tool's stage 2 ended after 160–300 steps, its deformation
+        a third to a half learnt (on a three-tined fork's training loads, with their own contact codes, 43 %
+        error at the loaded tine's end against 11 % after 620 steps). Where there are held-out validation scenes
+        (a user tool's validation blends) it may take 4500 steps whatever the dataset's size (150 epochs of the
+        built-in dataset; a user tool's 18 scenes: 900 epochs), stopped when they stop improving.
         ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
         ``quick``: ~1 minute in all (smoke runs).
         """
