@@ -71,9 +71,10 @@ def test_a_users_tool_replays_with_defaults_only(replays: dict[str, Any]) -> Non
     assert "gripper excluded" in rep["crop_exclusion"]  # the spec's fixture, from the model file
     assert rep["model_notes"] == []
     a = rep["accuracy"]
-    # issue 14's goals: the surface within a third of the undeformed shape's error (measured 0.16 against
-    # 0.71 mm), the tip within 20 % of the true tip deflection (11.5 %); the bend at rest is the F/T noise
-    # (0.03-0.05 N a sample) times the tool's compliance (measured 0.25 mm; bound 0.35 mm)
+    # issue 14's goals: the surface within a third of the undeformed shape's error, the tip within 20 % of the
+    # true tip deflection; the bend at rest is the F/T noise times the tool's compliance (bound 0.35 mm).
+    # Measured 2026-12-16 with the former schedule: 0.16 against 0.71 mm, 11.5 %, 0.25 mm; the benchmark's
+    # replay of this tool with the full schedule (2026-12-23): 0.19 against 0.71 mm, 14 %, 0.06 mm
     assert a["surface_err_m_rms"] < a["nominal_surface_err_m_rms"] / 3
     assert a["surface_err_m_rms"] < 6e-4
     assert a["tip_deflection_err_frac"] < 0.2
