@@ -23,15 +23,7 @@ from typing import Any
 
 import numpy as np
 from _machine import cpu_model  # benchmarks/_machine.py
-
-
-def _distance_to(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    d: np.ndarray = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
-    return d.astype(np.float64)
+from user_tools import _distance_to  # open3d's raycasting distance, as the user-tool figures use
 
 
 def oracle(model_path: Path, truth_path: Path, *, points: int, every: int, seed: int) -> dict[str, Any]:

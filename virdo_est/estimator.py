@@ -193,7 +193,7 @@ class SolverConfig:
     at a training load whose own code gives 15 %)."""
 
     reanchor_every: int | None = 10
-    """Every this many warm-started frames, solve the frame cold as well (from the prior mean) and keep the
+    """Every this many warm-started frames, solve the frame cold as well (from ``cold_starts``) and keep the
     result of lower cost: a warm start can hold the estimate in a worse local minimum after the load changes
     (measured on the pole: CD ×10³ 0.27 warm against 0.17 cold). None: never on a schedule."""
     reanchor_residual_ratio: float | None = 1.5
@@ -676,7 +676,7 @@ class Estimator:
         cold = self._solver.solve(prob, init=self._cold_start(prob, prior))
         if cold.ok and (not res.ok or cold.cost < res.cost):
             return replace(cold, iterations=cold.iterations + res.iterations,
-                           elapsed_s=cold.elapsed_s + res.elapsed_s, message="re-anchored from the prior mean")
+                           elapsed_s=cold.elapsed_s + res.elapsed_s, message="re-anchored by a cold solve")
         return replace(res, iterations=res.iterations + cold.iterations, elapsed_s=res.elapsed_s + cold.elapsed_s)
 
     def _cold_start(self, prob: VirdoLatentProblem, prior: LatentPrior) -> np.ndarray:

@@ -409,6 +409,15 @@ def validation_weight(blends: int) -> float:
     return ((blends + 1) // 2 + 0.5) / (blends + 1)
 
 
+def blend_cases(spec: Any, blends: int) -> list[tuple[int, int, float, str]]:
+    """Every blended BC of a user's spec, in BC order after its loads: (load a, load b, weight of a, split) —
+    :func:`blend_plan`'s training cases, then one ``val`` case per pair at :func:`validation_weight`."""
+    train = blend_plan(spec, blends)
+    pairs = list(dict.fromkeys((a, b) for a, b, _ in train))
+    wv = validation_weight(blends)
+    return [(a, b, w, "train") for a, b, w in train] + [(a, b, wv, "val") for a, b in pairs]
+
+
 def plan_user(tool: Tool, spec: Any, *, blends: int = 0) -> list[PlannedBC]:
     """One BC per ``[[load]]`` of the spec (its box's free surface nodes, its force), then the blended cases of
     :func:`blend_plan` (``blends`` per pair; training split), then one validation blend per pair (split ``val``:
@@ -426,11 +435,7 @@ def plan_user(tool: Tool, spec: Any, *, blends: int = 0) -> list[PlannedBC]:
         f = np.asarray(ld.force_N, dtype=np.float64)
         norm = float(np.linalg.norm(f))
         plans.append(PlannedBC(k, ld.split, ids, surf[ids].mean(axis=0), f / max(norm, 1e-300), None, f))
-    train = blend_plan(spec, blends)
-    pairs = list(dict.fromkeys((a, b) for a, b, _ in train))
-    wv = validation_weight(blends)
-    cases = [(a, b, w, "train") for a, b, w in train] + [(a, b, wv, "val") for a, b in pairs]
-    for j, (a, b, w, split) in enumerate(cases):
+    for j, (a, b, w, split) in enumerate(blend_cases(spec, blends)):
         pa, pb = plans[a], plans[b]
         fa = w * np.asarray(pa.force_N, dtype=np.float64)
         fb = (1.0 - w) * np.asarray(pb.force_N, dtype=np.float64)
@@ -687,8 +692,7 @@ def make_dataset(
 
 def _n_user_bcs(config: BuildConfig) -> int:
     spec = _user_spec(config)
-    train = blend_plan(spec, config.blends)
-    return len(spec.loads) + len(train) + len({(a, b) for a, b, _ in train})
+    return len(spec.loads) + len(blend_cases(spec, config.blends))
 
 
 def _remove_stale_temp_files(root: Path, names: list[str]) -> None:
