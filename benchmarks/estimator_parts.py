@@ -3,8 +3,9 @@
 Prints the mean time of one call (warm, median of five batches) of: the 300-point problem's linearisation
 (residuals and exact Jacobian, ``VirdoLatentProblem.linearize``), θ_d with its tangents, one residual evaluation;
 the deformation MLP over the per-frame mesh's vertices (``hypo_forward``, two or three a frame) and over 300
-points; θ_d alone; a (V×96)·(96×96) product (the MLPs' hidden layers); a tiny torch op (per-call overhead) — and the
-machine with its speed probe.
+points; θ_d alone; a cold start's ranking of the object's training codes (one evaluation each, and batched); a
+(V×96)·(96×96) product (the MLPs' hidden layers); a tiny torch op (per-call overhead) — and the machine with its
+speed probe.
 
     python benchmarks/estimator_parts.py [--model default] [--object spatula] [--points 300]
 """
@@ -63,6 +64,7 @@ def main() -> None:
     c = np.zeros(prob.dim)
     v = torch.zeros(prob.dim)
     n_v = mesh.shape[1]
+    codes = est._cold_codes if len(est._cold_codes) else rng.normal(0, 0.1, (20, prob.dim))  # (old files: 20 draws)
     with torch.no_grad():
         theta_d = est._affine.theta(c, force)
         W, A = torch.randn(n_v, 96), torch.randn(96, 96)
@@ -74,6 +76,10 @@ def main() -> None:
             (f"deformation MLP over {len(pts)} points",
              per_call_ms(lambda: hypo_forward(mesh[:, : len(pts)], theta_d), 400)),
             ("theta_d alone (for the mesh)", per_call_ms(lambda: est._affine.theta(c, force), 400)),
+            (f"cold start's ranking of the {len(codes)} training codes, one evaluate each",
+             per_call_ms(lambda: [prob.evaluate(q) for q in codes], 10)),
+            ("  the same, batched (evaluate_many, as the estimator does)",
+             per_call_ms(lambda: prob.evaluate_many(codes), 10)),
             (f"({n_v}x96)·(96x96) product", per_call_ms(lambda: W @ A, 1000)),
             ("a tiny torch op (per-call overhead)", per_call_ms(lambda: A + 1.0, 5000)),
         ]

@@ -682,20 +682,14 @@ class Estimator:
     def _cold_start(self, prob: VirdoLatentProblem, prior: LatentPrior) -> np.ndarray:
         """A cold solve's start (``SolverConfig.cold_starts``): the prior mean, or the training code (its force
         part the prior's, when the force is estimated too) with the lowest robust cost on this frame."""
-        start = prior.mean.copy()
         if len(self._cold_codes) == 0:
-            return start
+            return prior.mean.copy()
         lm = self.lm_config
-        best = math.inf
-        for code in (None, *self._cold_codes):
-            c = prior.mean.copy()
-            if code is not None:
-                c[: self.k] = code
-            _, rho = robust_weights(prob.evaluate(c) / lm.noise_sigma, lm.robust, lm.robust_scale)
-            cost = float(rho.sum()) + prior.cost(c)
-            if cost < best:
-                best, start = cost, c
-        return start
+        cands = np.repeat(prior.mean[None, :], 1 + len(self._cold_codes), axis=0)
+        cands[1:, : self.k] = self._cold_codes
+        _, rho = robust_weights(prob.evaluate_many(cands) / lm.noise_sigma, lm.robust, lm.robust_scale)
+        costs = rho.sum(axis=1) + np.array([prior.cost(c) for c in cands])
+        return cands[int(np.argmin(costs))].copy()  # the first of equal costs: the prior mean before any code
 
     def envelope_distance(self, c: np.ndarray) -> float:
         """Distance of a code c (k,) from the training codes' mean in their stds (each floored as

@@ -135,6 +135,12 @@ class LatentProblem(abc.ABC):
         with torch.no_grad():
             return self.residuals(torch.as_tensor(np.asarray(c, dtype=np.float32))).double().numpy()
 
+    def evaluate_many(self, cs: np.ndarray) -> np.ndarray:
+        """Residuals (B, N) float64 at each of B variables cs (B, d) (one :meth:`evaluate` each; subclasses may
+        batch them)."""
+        cs = np.asarray(cs, dtype=np.float64).reshape(-1, self.dim)
+        return np.stack([self.evaluate(c) for c in cs]) if len(cs) else np.zeros((0, self.num_data))
+
 
 # --------------------------------------------------------------------------------------------- solvers
 
@@ -830,6 +836,35 @@ class VirdoLatentProblem(LatentProblem):
         y = x + hypo_forward(x, theta_d)
         s = hypo_forward(y, self.theta_o).reshape(-1)
         return self._finish(s)
+
+    def evaluate_many(self, cs: np.ndarray) -> np.ndarray:
+        """Residuals (B, N + M) float64 at B variables cs (B, d) in one batched pass: θ_d of all B from one
+        product per hyper-network MLP (the ReLU patterns differ from variable to variable, so the pattern
+        cache, which serves one variable at a time, is not used), then D and O over the B point sets at once.
+        A cold start ranks the training codes with it: one call instead of B evaluations."""
+        cs = np.asarray(cs, dtype=np.float32).reshape(-1, self._dim)
+        B = len(cs)
+        if B == 0:
+            return np.zeros((0, self.n_data + self.n_free))
+        with torch.no_grad():
+            V = torch.as_tensor(cs)
+            hidden = torch.relu(torch.addmm(self._b_all, V, self._A_all.t()))  # (B, Σ hidden)
+            outs = [torch.addmm(bl, hidden[:, lo:hi], W.t())
+                    for (lo, hi), (W, bl) in zip(self._aff.spans, self._lasts, strict=True)]
+            weights, biases = [], []
+            for li, (o, i) in enumerate(self._aff.shapes):
+                weights.append(outs[2 * li].reshape(B, o, i))
+                biases.append(outs[2 * li + 1].reshape(B, o))
+            theta_d = HypoParams(tuple(weights), tuple(biases))
+            x = self.x.expand(B, -1, -1)
+            y = x + hypo_forward(x, theta_d)
+            theta_o = HypoParams(tuple(w.expand(B, -1, -1) for w in self.theta_o.weights),
+                                 tuple(b.expand(B, -1) for b in self.theta_o.biases))
+            s = hypo_forward(y, theta_o)[..., 0]  # (B, N + M)
+            if self.n_free:
+                s = torch.cat([s[:, : self.n_data], torch.clamp(s[:, self.n_data :], max=0.0) * self.free_weight],
+                              dim=1)
+        return s.double().numpy()
 
     def linearize(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (N + M,) and the exact Jacobian (N + M, d) at v, float64.

@@ -159,6 +159,30 @@ def test_a_shared_hyper_affine_gives_the_same_problem(model: VirdoModel) -> None
         VirdoLatentProblem(model, obj_idx=1, theta_o=theta_o, points=pts, force_N=U, affine=aff)
 
 
+def test_batched_evaluation_matches_one_evaluation_per_code(model: VirdoModel) -> None:
+    """``evaluate_many`` (a cold start's ranking of the training codes, one batched pass) gives each code's
+    residuals as ``evaluate`` does, free-space terms included. Tolerance 1e-5 of the largest |s|: the batched
+    products sum in another order than the single ones (float32), nothing more."""
+    rng = np.random.default_rng(7)
+    theta_o = round_sdf(model.config.object_net.hidden)
+    pts = rng.uniform(-0.6, 0.6, (90, 3))
+    free = rng.uniform(-0.6, 0.6, (30, 3))
+    cases: list[tuple[dict, int]] = [({"force_N": U, "free_points": free, "free_weight": 0.5}, K)]
+    if not model.linear_head:
+        cases.append(({"estimate_force": True}, K + 3))
+    for kw, d in cases:
+        prob = VirdoLatentProblem(model, obj_idx=0, theta_o=theta_o, points=pts, **kw)
+        cs = rng.normal(0, 0.5, (6, d))
+        if d > K:
+            cs[:, K:] = U
+        many = prob.evaluate_many(cs)
+        one = np.stack([prob.evaluate(c) for c in cs])
+        assert many.shape == (6, prob.num_data + prob.n_free)
+        assert np.abs(one[0] - one[1]).max() > 1e-4  # the codes differ in their residuals
+        assert np.allclose(many, one, atol=1e-5 * np.abs(one).max())
+        assert prob.evaluate_many(np.zeros((0, d))).shape == (0, prob.num_data + prob.n_free)
+
+
 def test_joint_force_jacobian_and_free_space_terms_match_autodiff(model: VirdoModel) -> None:
     rng = np.random.default_rng(1)
     theta_o = round_sdf(model.config.object_net.hidden)
