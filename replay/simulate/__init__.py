@@ -53,48 +53,15 @@ The package by role: :mod:`~replay.simulate.config` (the configuration dataclass
 :mod:`~replay.simulate.load` (the tool and its FEM load stations), :mod:`~replay.simulate.scene` (rig, wrist
 motion, gripper and table meshes), :mod:`~replay.simulate.messages` (the ROS messages),
 :mod:`~replay.simulate.truth` (the sidecar) and :mod:`~replay.simulate.session` (:func:`simulate_session`, in
-steps); the log goes through :mod:`replay.sinks.logwriter`.
+steps); the log goes through :mod:`replay.sinks.logwriter`. The package's names are imported lazily (the stub
+``__init__.pyi`` lists them), so that the truth helpers, which a replay of any log calls, do not load the
+simulator's meshing and rendering stack (0.27 s of imports measured here, open3d's visualisation and trimesh
+among them).
 """
 
 from __future__ import annotations
 
-from replay.simulate.config import (
-    FORMATS,
-    GRAVITY,
-    CameraConfig,
-    FrameNames,
-    FTConfig,
-    LoadConfig,
-    LogFormat,
-    RigConfig,
-    RobustnessConfig,
-    SessionConfig,
-    SessionInfo,
-    SimulationError,
-    TopicConfig,
-)
-from replay.simulate.messages import encode_compressed_depth
-from replay.simulate.session import simulate_session
-from replay.simulate.truth import find_truth, read_truth, truth_path_for, write_truth
+import lazy_loader
 
-__all__ = [
-    "FORMATS",
-    "GRAVITY",
-    "CameraConfig",
-    "FTConfig",
-    "FrameNames",
-    "LoadConfig",
-    "LogFormat",
-    "RigConfig",
-    "RobustnessConfig",
-    "SessionConfig",
-    "SessionInfo",
-    "SimulationError",
-    "TopicConfig",
-    "encode_compressed_depth",
-    "find_truth",
-    "read_truth",
-    "simulate_session",
-    "truth_path_for",
-    "write_truth",
-]
+# The public names are those of __init__.pyi (editors and type checkers read it), each imported on first use.
+__getattr__, __dir__, __all__ = lazy_loader.attach_stub(__name__, __file__)
