@@ -426,3 +426,33 @@ def test_a_small_dataset_gets_the_steps_and_validation_spacing_of_a_large_one(
     assert res.epochs_run["deform"] == 3
     assert [e for s, e in seen if s == "deform"] == [1, 2]
     assert sum(r.steps for r in res.history if r.stage == "deform") == 6
+
+
+def test_learning_rate_decays_over_the_stage_and_the_cap_is_no_early_stop(
+    data: TrainingData, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``lr_final_rel``: the optimiser's learning rate in each epoch is the half cosine from ``lr`` to
+    ``lr_final_rel × lr`` over the stage's epoch cap (read off Adam's param group as each step takes it); a
+    stage that runs to its cap is not "stopped early" even where its last validation used up the patience."""
+    assert TrainConfig.for_profile("cpu").deform.lr_final_rel < 1  # the shipped stage 2 decays
+    with pytest.raises(ConfigError, match="lr_final_rel"):
+        StageConfig(lr_final_rel=0.0)
+    lrs: list[float] = []
+    real_step = torch.optim.Adam.step
+
+    def spy(self: torch.optim.Adam, *args: object, **kwargs: object) -> object:
+        lrs.append(float(self.param_groups[0]["lr"]))
+        return real_step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    vals = iter([3.0, 4.0, 5.0])
+    monkeypatch.setattr(loop_mod, "validate", lambda *a: next(vals) if a[1] == "deform" else 1.0)
+    cfg = _tiny(2)
+    cfg = dataclasses.replace(cfg, deform=dataclasses.replace(cfg.deform, epochs=3, scenes_per_step=1, lr=1e-3,
+                                                              lr_final_rel=0.1, val_every=1, patience=2))
+    small = dataclasses.replace(data, train=data.train[:2], val=data.val[:1])
+    res = train(small, config=cfg, progress=False)
+    deform_lrs = lrs[-6:]  # 3 epochs × 2 steps
+    assert deform_lrs == pytest.approx([1e-3, 1e-3, 5.5e-4, 5.5e-4, 1e-4, 1e-4])
+    assert res.epochs_run["deform"] == 3  # two bad validations (4.0, 5.0) used up the patience at the cap
+    assert not res.stopped_early["deform"]

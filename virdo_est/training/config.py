@@ -6,6 +6,7 @@ profiles).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +22,12 @@ CPU_SDF_WEIGHT = 3e4
 built-in tools (cpu profile, quick dataset, whose off-surface samples are mostly near the surface) stay at
 the s ≈ 0 minimum even at 1e5 (off L1 0.048 after 400 steps) and learn at 3e4 (0.010 after 300 steps,
 83 % of inside points predicted inside)."""
+
+LR_FINAL_REL = 0.05
+"""Where the shipped CPU schedule's stage 2 learning rate ends (a fraction of its 5e-4, half-cosine decay over
+the stage's epoch cap; :attr:`StageConfig.lr_final_rel`). At a constant 5e-4 a user tool's validation error
+jumped by 2–3× between validations 300 steps apart to the end of the stage (a wide blade's: 0.41–1.22 ×10⁻³),
+so which checkpoint early stopping kept was luck."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +60,9 @@ class StageConfig:
     val_every_steps: int = 0
     """Validate no more often than every this many optimiser steps (``val_every`` epochs at the least), so
     that ``patience`` means the same amount of training on a small dataset as on a large one."""
+    lr_final_rel: float = 1.0
+    """The learning rate falls from ``lr`` to ``lr_final_rel × lr`` along a half cosine over the stage's epoch
+    cap (:meth:`schedule`), set at the start of each epoch (a resumed run continues it); 1 = constant."""
 
     def schedule(self, n_scenes: int, *, held_out: bool = True) -> tuple[int, int]:
         """(epoch cap, validate every this many epochs) for a stage of ``n_scenes`` scenes (``held_out``: its
@@ -64,6 +74,18 @@ class StageConfig:
             epochs = max(epochs, -(-self.min_steps // steps_per_epoch))
         every = max(self.val_every, -(-self.val_every_steps // steps_per_epoch))
         return epochs, every
+    def lr_factor(self, epoch: int, max_epochs: int) -> float:
+        """The learning rate's fraction of ``lr`` in epoch ``epoch`` (0-based) of a stage capped at
+        ``max_epochs``: 1 at the start, ``lr_final_rel`` in the last epoch (a half cosine between)."""
+        if self.lr_final_rel == 1.0 or max_epochs <= 1:
+            return 1.0
+        t = min(1.0, max(0.0, epoch / (max_epochs - 1)))
+        return self.lr_final_rel + (1.0 - self.lr_final_rel) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    def __post_init__(self) -> None:
+        if not 0 < self.lr_final_rel <= 1:
+            raise ConfigError(f"stage config: lr_final_rel must be in (0, 1], got {self.lr_final_rel!r}")
+
     losses: LossWeights = field(default_factory=LossWeights)
     """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
 
@@ -141,7 +163,8 @@ class TrainConfig:
         a third to a half learnt (on a three-tined fork's training loads, with their own contact codes, 43 %
         error at the loaded tine's end against 11 % after 620 steps). Where there are held-out validation scenes
         (a user tool's validation blends) it may take 4500 steps whatever the dataset's size (150 epochs of the
-        built-in dataset; a user tool's 18 scenes: 900 epochs), stopped when they stop improving.
+        built-in dataset; a user tool's 18 scenes: 900 epochs), stopped when they stop improving; its learning
+        rate decays to :data:`LR_FINAL_REL` of 5e-4 over the stage (half cosine).
         ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
         ``quick``: ~1 minute in all (smoke runs).
         """
@@ -155,12 +178,12 @@ class TrainConfig:
                               patience=5, time_budget_s=900.0, losses=losses)
         deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
                              patience=5, time_budget_s=2400.0, losses=losses, min_steps=4500,
-                             val_every_steps=300)
+                             val_every_steps=300, lr_final_rel=LR_FINAL_REL)
         if quick:
             nominal = dataclasses.replace(nominal, epochs=150, val_every=50, points_per_scene=2000,
                                           time_budget_s=25.0)
             deform = dataclasses.replace(deform, epochs=6, val_every=3, points_per_scene=1500,
-                                         time_budget_s=30.0, min_steps=0, val_every_steps=0)
+                                         time_budget_s=30.0, min_steps=0, val_every_steps=0, lr_final_rel=1.0)
         return cls(model=model, nominal=nominal, deform=deform,
                    validation=ValidationConfig(resolution=64 if quick else 128))
 

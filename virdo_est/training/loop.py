@@ -133,6 +133,10 @@ def train(
             while state.epoch < max_epochs:
                 epoch = state.epoch
                 t0 = time.perf_counter()
+                lr_factor = st.lr_factor(epoch, max_epochs)
+                for group, (_, _, base_lr) in zip(optimizer.param_groups, _trainable(model, stage, config),
+                                                  strict=True):
+                    group["lr"] = base_lr * lr_factor
                 rng = np.random.default_rng([config.seed, STAGES.index(stage), epoch])
                 order = rng.permutation(len(scenes))
                 sums: dict[str, float] = {}
@@ -176,9 +180,10 @@ def train(
                     on_epoch(record)
                 bar.update(1)
                 bar.set_postfix(loss=f"{record.loss:.4g}", val=f"{state.best:.3g}")
-                if st.patience and state.bad_validations >= st.patience:
+                # early: patience or the time budget ended the stage before its epoch cap (not at the cap)
+                if not last and st.patience and state.bad_validations >= st.patience:
                     stopped = True
-                if st.time_budget_s and state.stage_seconds >= st.time_budget_s:
+                if not last and st.time_budget_s and state.stage_seconds >= st.time_budget_s:
                     stopped = True
                 if ckpt is not None and (state.epoch % config.checkpoint_every == 0):
                     save_checkpoint(ckpt, model, optimizer, best_state=best_state, state=state, config=config)
