@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _machine import cpu_model  # benchmarks/_machine.py
+from _machine import cpu_model, speed_probe  # benchmarks/_machine.py
 
 from replay.simulate import truth_path_for
 
@@ -306,7 +306,8 @@ def main() -> None:
     if bad:
         raise SystemExit(f"--tools: unknown {', '.join(bad)} (known: {', '.join(TOOLS)})")
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; {'quick' if args.quick else 'full'} run, "
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores, speed probe {speed_probe()}; "
+          f"{'quick' if args.quick else 'full'} run, "
           f"{args.frames} frames per session, training budget "
           f"{'the profile default' if args.minutes is None else f'{args.minutes} min'}", flush=True)
     rows = []
