@@ -285,11 +285,15 @@ class ShapeConfig:
     with the shipped model (at most 2 in 360 frames; 7 with the former paper-head model)."""
     fallback_max_iter: int = 2
     """Newton iterations of the model's damped float64 ``deformed_positions`` where the chord iterations did not
-    converge (each costs about ten chord iterations: up to nine step-halving evaluations). Where that does not
-    converge either, the frame's shape is the previous frame's (or the nominal one) with status
-    ``shape_not_converged``: no code makes a frame's mesh cost more than these caps. Measured with the shipped
-    (linear-head) model from a cold start (``benchmarks/estimator_guards.py --objects spatula,pole --frames 10
-    --variants guarded --mesh-codes``, 6 codes each at 10 / 30 / 100 / 500 training-code stds): these caps
+    converge: on the vertices still above ``tol`` only, started where the chord iterations left them (each
+    iteration costs about ten chord iterations of those vertices: up to nine step-halving evaluations). Until
+    2026-12-23 it restarted every vertex from p − D(p): on a replayed blade 7 of 150 frames were then flagged for
+    one or two vertices of ~1000 at 1.5–2.4× the tolerance (30–50 µm; a root next to a ReLU kink of D, where the
+    chord steps cycle); now none. Where that does not converge either, the frame's shape is the previous frame's
+    (or the nominal one) with status ``shape_not_converged``: no code makes a frame's mesh cost more than these
+    caps. Measured (with the former restart) with the shipped (linear-head) model from a cold start
+    (``benchmarks/estimator_guards.py --objects spatula,pole --frames 10 --variants guarded --mesh-codes``,
+    6 codes each at 10 / 30 / 100 / 500 training-code stds): these caps
     converged on 6 / 5 / 2 / 0 (spatula) and 6 / 6 / 1 / 0 (pole) codes in at most 0.15 s; the former 30 + 30
     on 6 / 6 / 3 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran 32–33 iterations, 0.85–4.7 s a frame (the
     former paper-head model: up to 7.6 s). Codes farther than ``GuardConfig.envelope_sigma`` (25) are flagged
@@ -800,7 +804,17 @@ class Estimator:
             if rn <= cfg.tol:
                 converged = True
             if not converged and cfg.fallback_max_iter > 0:
-                x, report = self.model.deformed_positions(p, theta_d, tol=cfg.tol, max_iter=cfg.fallback_max_iter)
+                # each vertex's x + D(x) = p is its own problem: the damped float64 Newton goes on from the
+                # chord iterations' x, on the vertices still above the tolerance only (on a piecewise-linear
+                # D, a root next to a ReLU kink makes undamped Newton steps cycle at one or two vertices)
+                left = (r.norm(dim=-1) > cfg.tol)[0]
+                if not bool(torch.isfinite(x).all()):
+                    left = torch.ones_like(left)
+                    x = p - hypo_forward(p, theta_d)
+                x_left, report = self.model.deformed_positions(p[:, left], theta_d, tol=cfg.tol,
+                                                               max_iter=cfg.fallback_max_iter, init=x[:, left])
+                x = x.clone()
+                x[:, left] = x_left
                 converged = bool(report.converged)
                 work += report.iterations
         self.last_shape_iterations = work

@@ -270,6 +270,43 @@ def test_shape_matches_the_models_deformed_positions_from_any_start(model: Virdo
     assert np.abs(nxt - ref2_m).max() < tol_m
 
 
+def test_shape_fallback_goes_on_from_the_chord_result_at_the_unconverged_vertices_only(
+    model: VirdoModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each vertex's x + D(x) = p is its own problem: where the chord iterations leave some vertices above the
+    tolerance (here: one iteration allowed), the damped float64 Newton runs on those vertices alone, started
+    where the chord iterations left them, and the frame's shape converges. (A replayed blade had 7 frames of
+    150 flagged ``shape_not_converged`` for one or two vertices of ~1000 at 1.5–2.4× the tolerance, 30–50 µm,
+    when the fallback restarted every vertex from p − D(p) with its two iterations.)"""
+    cfg = EstimatorConfig(shape=ShapeConfig(tol=1e-6, max_iter=1, fallback_max_iter=8))
+    est = Estimator(model, object="ball", config=cfg)
+    c = np.random.default_rng(6).normal(0, 0.1, K)
+    calls: list[tuple[int, bool]] = []
+    real = model.deformed_positions
+
+    def spy(p: torch.Tensor, theta: object, **kw: object):  # type: ignore[no-untyped-def]
+        calls.append((int(p.shape[1]), kw.get("init") is not None))
+        return real(p, theta, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(model, "deformed_positions", spy)
+    verts, _, ok = est.shape_from_latent(c, U)
+    assert ok
+    assert len(calls) == 1
+    n_left, started = calls[0]
+    assert 0 < n_left < len(est.nominal)  # only the vertices the chord iteration left above the tolerance
+    assert started  # from where it left them
+    monkeypatch.setattr(model, "deformed_positions", real)
+    with torch.no_grad():
+        theta_d = model.deform_params_from_contact(
+            torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
+        )
+        ref, report = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_d, tol=1e-7)
+    assert report.converged
+    ref_m = model.objects[0].to_metres(ref[0].numpy())
+    # float32 vertices: a few float32 ulps of the normalised frame above the 1e-6 tolerance, in metres
+    assert np.abs(verts - ref_m).max() < 1e-5 * model.objects[0].scale_m
+
+
 def test_free_space_samples_lie_on_the_camera_rays(model: VirdoModel) -> None:
     import json
 

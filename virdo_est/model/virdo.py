@@ -402,12 +402,14 @@ class VirdoModel(nn.Module):
         return s.squeeze(-1), ds.squeeze(-1).permute(1, 2, 0)
 
     def deformed_positions(
-        self, nominal: Tensor, theta_d: HypoParams, *, tol: float = 1e-6, max_iter: int = 50
+        self, nominal: Tensor, theta_d: HypoParams, *, tol: float = 1e-6, max_iter: int = 50,
+        init: Tensor | None = None,
     ) -> tuple[Tensor, ConvergenceReport]:
         """Solve x + D(x) = p for x: where a nominal point p (B, N, 3) sits on the deformed shape.
 
         Newton's method in float64 with the exact 3×3 Jacobian I + ∂D/∂x (forward mode) and step halving,
-        started at x₀ = p − D(p). Returns (x (B, N, 3) in p's dtype, ConvergenceReport). No gradient flows.
+        started at ``init`` (B, N, 3) where given, else at x₀ = p − D(p). Returns (x (B, N, 3) in p's dtype,
+        ConvergenceReport). No gradient flows.
         """
         _check_points(nominal, theta_d.batch_size)
         with torch.no_grad():
@@ -420,7 +422,7 @@ class VirdoModel(nn.Module):
             def residual(x: Tensor) -> Tensor:
                 return x + hypo_forward(x, params) - p
 
-            x = p - hypo_forward(p, params)
+            x = p - hypo_forward(p, params) if init is None else init.detach().to(torch.float64).reshape(p.shape)
             r = residual(x)
             rn = r.norm(dim=-1)
             it = 0
