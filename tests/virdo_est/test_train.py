@@ -456,3 +456,29 @@ def test_learning_rate_decays_over_the_stage_and_the_cap_is_no_early_stop(
     assert deform_lrs == pytest.approx([1e-3, 1e-3, 5.5e-4, 5.5e-4, 1e-4, 1e-4])
     assert res.epochs_run["deform"] == 3  # two bad validations (4.0, 5.0) used up the patience at the cap
     assert not res.stopped_early["deform"]
+
+
+def test_correspondence_validation_is_the_deformation_fields_error_at_the_nodes(
+    data: TrainingData, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``deform_metric="correspondence"``: the mean distance of x + D(x) from each deformed node's nominal node
+    — 0 where D maps every node home, the mean true displacement where D is zero, half of it where D goes half
+    the way (a tangential displacement, which the on-surface |s| cannot see, counts the same). Exact up to
+    float32 rounding (1e-6 of displacements ~0.05)."""
+    from virdo_est.training.validation import validate
+
+    obj = 0
+    nominal = data.nominal[obj]
+    rng = np.random.default_rng(3)
+    d = rng.normal(0, 0.03, nominal.surface_nodes.shape).astype(np.float32)  # a displacement per node
+    scene = dataclasses.replace(data.val[obj], object_index=obj, surface_nodes=nominal.surface_nodes + d)
+    small = dataclasses.replace(data, val=[scene])
+    cfg = dataclasses.replace(_tiny(1), validation=ValidationConfig(deform_metric="correspondence"))
+    model = train(_small_data(data), config=_tiny(1), progress=False).model
+    for frac in (1.0, 0.0, 0.5):
+        monkeypatch.setattr(model, "deformation", lambda x, theta, frac=frac: -frac * torch.from_numpy(d)[None])
+        want = (1.0 - frac) * float(np.linalg.norm(d, axis=1).mean())
+        assert validate(model, "deform", small, cfg, 0) == pytest.approx(want, abs=1e-6)
+    bad = dataclasses.replace(small, val=[dataclasses.replace(scene, surface_nodes=scene.surface_nodes[:-1])])
+    with pytest.raises(ConfigError, match="same nodes in the same order"):
+        validate(model, "deform", bad, cfg, 0)

@@ -98,7 +98,9 @@ class ValidationConfig:
 
     deform_metric: str = "surface"
     """``surface``: the mean |s(x)| of the deformed SDF at the scenes' true deformed surface nodes (normalised
-    units; 0 = every node on the predicted surface). ``cd``: the nominal stage's CD. The CD cannot see a
+    units; 0 = every node on the predicted surface). ``correspondence``: the mean distance of x + D(x) from
+    the node's nominal position, over those nodes (normalised units; the deformation field's own error,
+    tangential parts included, which |s| cannot see). ``cd``: the nominal stage's CD. The CD cannot see a
     deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on a 25 cm
     tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160 Adam
     steps with the deformation a third learnt; the on-surface error falls as long as the fit improves."""
@@ -111,8 +113,9 @@ class ValidationConfig:
     """Subsample both clouds to at most this many points (seeded)."""
 
     def __post_init__(self) -> None:
-        if self.deform_metric not in ("surface", "cd"):
-            raise ConfigError(f"validation.deform_metric must be 'surface' or 'cd', got {self.deform_metric!r}")
+        if self.deform_metric not in ("surface", "correspondence", "cd"):
+            raise ConfigError("validation.deform_metric must be 'surface', 'correspondence' or 'cd', got "
+                              f"{self.deform_metric!r}")
 
 
 def _nominal_stage() -> StageConfig:

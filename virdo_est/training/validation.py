@@ -13,6 +13,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from virdo_est.errors import ConfigError
 from virdo_est.model.hyper import HypoParams
 from virdo_est.model.virdo import VirdoModel
 from virdo_est.training.config import STAGES, TrainConfig
@@ -89,8 +90,9 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     else:
         scenes = data.val or data.train
-        # the on-surface error is one forward pass per scene: all of them (the CD meshes: a spread of a few)
-        for scene in (scenes if vc.deform_metric == "surface" else _spread(scenes, vc.max_scenes)):
+        # the on-surface and correspondence errors are one forward pass per scene: all of them (the CD meshes: a
+        # spread of a few)
+        for scene in (scenes if vc.deform_metric != "cd" else _spread(scenes, vc.max_scenes)):
             obj = [scene.object_index]
             with torch.no_grad():
                 theta_o = model.object_params(obj)
@@ -100,6 +102,16 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                 if vc.deform_metric == "surface":
                     x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
                     cds.append(float(model.sdf_deformed(x, theta_o, theta_d).abs().mean()))
+                    continue
+                if vc.deform_metric == "correspondence":  # D at each deformed node against its nominal node
+                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
+                    target = np.asarray(data.nominal[scene.object_index].surface_nodes, np.float32)
+                    if target.shape != tuple(x.shape[1:]):
+                        raise ConfigError(f"validation: {scene.name or 'a scene'} has {x.shape[1]} surface nodes, "
+                                          f"its nominal shape {len(target)}: the correspondence metric needs the "
+                                          "same nodes in the same order")
+                    moved = (x + model.deformation(x, theta_d))[0].numpy()
+                    cds.append(float(np.linalg.norm(moved - target, axis=1).mean()))
                     continue
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
