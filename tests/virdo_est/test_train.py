@@ -462,7 +462,8 @@ def test_correspondence_validation_is_the_deformation_fields_error_at_the_nodes(
     data: TrainingData, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``deform_metric="correspondence"``: the mean distance of x + D(x) from each deformed node's nominal node
-    — 0 where D maps every node home, the mean true displacement where D is zero, half of it where D goes half
+    (``"deflection"``: at the most displaced nodes, relative to their displacement) — 0 where D maps every node
+    home, the mean true displacement where D is zero, half of it where D goes half
     the way (a tangential displacement, which the on-surface |s| cannot see, counts the same). Exact up to
     float32 rounding (1e-6 of displacements ~0.05)."""
     from virdo_est.training.validation import validate
@@ -475,10 +476,19 @@ def test_correspondence_validation_is_the_deformation_fields_error_at_the_nodes(
     small = dataclasses.replace(data, val=[scene])
     cfg = dataclasses.replace(_tiny(1), validation=ValidationConfig(deform_metric="correspondence"))
     model = train(_small_data(data), config=_tiny(1), progress=False).model
+    defl = dataclasses.replace(_tiny(1), validation=ValidationConfig(deform_metric="deflection"))
     for frac in (1.0, 0.0, 0.5):
         monkeypatch.setattr(model, "deformation", lambda x, theta, frac=frac: -frac * torch.from_numpy(d)[None])
         want = (1.0 - frac) * float(np.linalg.norm(d, axis=1).mean())
         assert validate(model, "deform", small, cfg, 0) == pytest.approx(want, abs=1e-6)
+        # "deflection": the same error relative to the displacement, at the most displaced nodes: 1 − frac
+        assert validate(model, "deform", small, defl, 0) == pytest.approx(1.0 - frac, abs=1e-5)
+    # only the most displaced nodes count: an error at the others leaves it unchanged
+    small_d = np.linalg.norm(d, axis=1) < np.quantile(np.linalg.norm(d, axis=1), 0.5)
+    off = np.where(small_d[:, None], d, 0.0).astype(np.float32)  # D wrong (zero) at the least displaced half
+    monkeypatch.setattr(model, "deformation", lambda x, theta: -torch.from_numpy(d - off)[None])
+    assert validate(model, "deform", small, defl, 0) == pytest.approx(0.0, abs=1e-6)
+    assert validate(model, "deform", small, cfg, 0) > 1e-3
     bad = dataclasses.replace(small, val=[dataclasses.replace(scene, surface_nodes=scene.surface_nodes[:-1])])
     with pytest.raises(ConfigError, match="same nodes in the same order"):
         validate(model, "deform", bad, cfg, 0)

@@ -100,11 +100,15 @@ class ValidationConfig:
     """``surface``: the mean |s(x)| of the deformed SDF at the scenes' true deformed surface nodes (normalised
     units; 0 = every node on the predicted surface). ``correspondence``: the mean distance of x + D(x) from
     the node's nominal position, over those nodes (normalised units; the deformation field's own error,
-    tangential parts included, which |s| cannot see). ``cd``: the nominal stage's CD. The CD cannot see a
+    tangential parts included, which |s| cannot see). ``deflection``: that error at the ``deflection_top``
+    fraction of the nodes that the scene displaces most (at least 10), relative to their mean true
+    displacement (a tip-deflection error). ``cd``: the nominal stage's CD. The CD cannot see a
     deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on a 25 cm
     tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160 Adam
     steps with the deformation a third learnt; the on-surface error falls as long as the fit improves."""
 
+    deflection_top: float = 0.05
+    """See ``deform_metric`` (``deflection``)."""
     resolution: int = 128
     """Grid points per axis (evaluated narrow-band; the built-in tools are ~0.02–0.08 thick, normalised)."""
     max_scenes: int = 6
@@ -113,9 +117,11 @@ class ValidationConfig:
     """Subsample both clouds to at most this many points (seeded)."""
 
     def __post_init__(self) -> None:
-        if self.deform_metric not in ("surface", "correspondence", "cd"):
-            raise ConfigError("validation.deform_metric must be 'surface', 'correspondence' or 'cd', got "
-                              f"{self.deform_metric!r}")
+        if self.deform_metric not in ("surface", "correspondence", "deflection", "cd"):
+            raise ConfigError("validation.deform_metric must be 'surface', 'correspondence', 'deflection' or 'cd', "
+                              f"got {self.deform_metric!r}")
+        if not 0 < self.deflection_top <= 1:
+            raise ConfigError(f"validation.deflection_top must be in (0, 1], got {self.deflection_top!r}")
 
 
 def _nominal_stage() -> StageConfig:

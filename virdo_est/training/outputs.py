@@ -53,7 +53,8 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
         ax, axv = axes[0][j], axes[1][j]
         ax.set_title(f"stage {stage}: loss terms")
         metric = ("CD (normalised²)" if stage == "nominal" or deform_metric == "cd"
-                  else {"surface": "on-surface |SDF|", "correspondence": "correspondence error"}[deform_metric])
+                  else {"surface": "on-surface |SDF|", "correspondence": "correspondence error",
+                     "deflection": "relative deflection error"}[deform_metric])
         axv.set_title(f"stage {stage}: validation {metric}")
         if rows:
             ep = [r.epoch for r in rows]

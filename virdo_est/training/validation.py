@@ -103,15 +103,22 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                     x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
                     cds.append(float(model.sdf_deformed(x, theta_o, theta_d).abs().mean()))
                     continue
-                if vc.deform_metric == "correspondence":  # D at each deformed node against its nominal node
-                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
+                if vc.deform_metric in ("correspondence", "deflection"):  # D at each deformed node against
+                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]  # its nominal
                     target = np.asarray(data.nominal[scene.object_index].surface_nodes, np.float32)
                     if target.shape != tuple(x.shape[1:]):
                         raise ConfigError(f"validation: {scene.name or 'a scene'} has {x.shape[1]} surface nodes, "
-                                          f"its nominal shape {len(target)}: the correspondence metric needs the "
-                                          "same nodes in the same order")
+                                          f"its nominal shape {len(target)}: the {vc.deform_metric} metric needs "
+                                          "the same nodes in the same order")
                     moved = (x + model.deformation(x, theta_d))[0].numpy()
-                    cds.append(float(np.linalg.norm(moved - target, axis=1).mean()))
+                    err = np.linalg.norm(moved - target, axis=1)
+                    if vc.deform_metric == "correspondence":
+                        cds.append(float(err.mean()))
+                        continue
+                    true = np.linalg.norm(scene.surface_nodes - target, axis=1)
+                    n_top = max(10, int(np.ceil(vc.deflection_top * len(true))))
+                    top = np.argsort(true)[-n_top:]  # the nodes that bend most: a tool's loaded ends
+                    cds.append(float(err[top].mean() / max(float(true[top].mean()), 1e-12)))
                     continue
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
