@@ -102,10 +102,13 @@ class ValidationConfig:
     the node's nominal position, over those nodes (normalised units; the deformation field's own error,
     tangential parts included, which |s| cannot see). ``deflection``: that error at the ``deflection_top``
     fraction of the nodes that the scene displaces most (at least 10), relative to their mean true
-    displacement (a tip-deflection error). ``cd``: the nominal stage's CD. The CD cannot see a
-    deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on a 25 cm
-    tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160 Adam
-    steps with the deformation a third learnt; the on-surface error falls as long as the fit improves."""
+    displacement (a tip-deflection error). ``cd``: the nominal stage's CD. Measured on a three-tined fork's
+    session (tip error of the replay, seeds 300 / 1 / 2): ``surface`` 23 / 27 / 20 %, ``deflection`` 25 / 34 / 34 %
+    (its noise ran out the patience after 1800–3300 steps), ``correspondence`` 28 % (seed 300): the default
+    stays. The CD cannot see a deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised
+    units is ~2 mm on a 25 cm tool, more than a user tool's whole error), so on a small dataset it stopped the
+    stage after 160 Adam steps with the deformation a third learnt; the on-surface error falls as long as the
+    fit improves."""
 
     deflection_top: float = 0.05
     """See ``deform_metric`` (``deflection``)."""
