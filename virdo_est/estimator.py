@@ -65,6 +65,7 @@ from virdo_est.infer import (
     VirdoLatentProblem,
     robust_weights,
 )
+from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES, shape_mesh
 from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
 from virdo_est.model.hyper import hypo_forward, hypo_forward_tangent
 from virdo_est.records import EstimateStatus, FilterStatus, ForceSource, ShapeEstimate, without_shape
@@ -262,7 +263,7 @@ class ForceConfig:
 class ShapeConfig:
     """How the per-frame mesh and deflections are computed."""
 
-    max_vertices: int | None = 600
+    max_vertices: int | None = SHAPE_MAX_VERTICES
     """Decimate the model's nominal mesh (open3d quadric decimation) to about this many vertices, then split
     every edge longer than ``max_edge_m`` (trimesh), for the per-frame shape; None keeps the model's mesh. The
     cost of a frame's shape and of writing it is linear in the vertex count. Quadric decimation alone spends few
@@ -270,7 +271,7 @@ class ShapeConfig:
     ×10³ on ``benchmarks/estimator.py`` doubled, 0.16 → 0.33); with the long edges split again the deformed
     meshes of the built-in tools are within the sampling noise of the full ones (Chamfer ×10³ 0.011–0.045 against
     0.011–0.044 between two samplings of one mesh) at 650–2400 vertices instead of 2000–4800."""
-    max_edge_m: float = 0.03
+    max_edge_m: float = SHAPE_MAX_EDGE_M
     """See ``max_vertices`` (metres, object frame)."""
     tip_vertex: int | None = None
     """Index of the model's nominal-mesh vertex reported as the tip (mapped to the nearest vertex of the
@@ -491,10 +492,18 @@ class Estimator:
             self.theta_o: HypoParams = model.object_params([self.obj_idx]).detach()
             self._affine = HyperAffine.of(model, self.obj_idx)  # Ψ_d's first layers, affine in (c, u)
         full = np.asarray(self.info.mesh_vertices, dtype=np.float32)
-        self.nominal, self.faces = _display_mesh(
-            full, np.asarray(self.info.mesh_faces, dtype=np.int32), self.config.shape.max_vertices,
-            max_edge=self.config.shape.max_edge_m / self.info.scale_m,
-        )
+        sc = self.config.shape
+        self.shape_mesh_source: Literal["model file", "computed"] = "computed"
+        """Where the per-frame mesh came from: the model file (``ObjectInfo.shape_vertices``, made by ``train``
+        with these ``ShapeConfig`` settings) or decimated here."""
+        if (self.info.shape_params is not None and self.info.shape_vertices is not None
+                and self.info.shape_faces is not None
+                and self.info.shape_params == (sc.max_vertices, float(sc.max_edge_m))):
+            self.nominal, self.faces = self.info.shape_vertices, self.info.shape_faces
+            self.shape_mesh_source = "model file"
+        else:
+            self.nominal, self.faces = shape_mesh(full, np.asarray(self.info.mesh_faces, dtype=np.int32),
+                                                  sc.max_vertices, max_edge=sc.max_edge_m / self.info.scale_m)
         self.nominal_m = self.info.to_metres(self.nominal)
         tip = self.config.shape.tip_vertex
         if tip is None:
@@ -1159,32 +1168,6 @@ class Estimator:
         grid = evaluate_sdf_grid(sdf, GridConfig(resolution=res))
         mesh = marching_cubes(grid)
         return self.info.to_metres(mesh.vertices), np.asarray(mesh.faces, dtype=np.int32)
-
-
-def _display_mesh(
-    vertices: np.ndarray, faces: np.ndarray, max_vertices: int | None, *, max_edge: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The nominal mesh (V, 3) float32 / (F, 3) int32 for the per-frame shape: decimated by open3d's quadric
-    decimation to about ``max_vertices`` vertices where it has more (a closed mesh has ~2 faces per vertex), then
-    every edge longer than ``max_edge`` (normalised units) split by trimesh, so that it can bend everywhere."""
-    if max_vertices is None or len(vertices) <= max_vertices or len(faces) == 0:
-        return vertices, faces
-    import open3d as o3d
-    import trimesh
-
-    mesh = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(vertices.astype(np.float64)), o3d.utility.Vector3iVector(faces)
-    )
-    small = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * int(max_vertices))
-    small.remove_unreferenced_vertices()
-    v = np.asarray(small.vertices, dtype=np.float64)
-    f = np.asarray(small.triangles, dtype=np.int64)
-    if len(v) < 4 or len(f) == 0:  # a degenerate result: keep the model's mesh
-        return vertices, faces
-    v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=float(max_edge))
-    if len(v) >= len(vertices):  # no smaller than the model's own: keep that
-        return vertices, faces
-    return np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32)
 
 
 def _trained_force_projector(info: ObjectInfo, rel: float | None) -> np.ndarray | None:

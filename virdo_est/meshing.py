@@ -382,3 +382,37 @@ def write_ply(path: str | os.PathLike[str], mesh: SurfaceMesh, *, comment: str =
         fmt = b"format binary_little_endian 1.0\n"
         data = data.replace(fmt, fmt + f"comment {comment}\n".encode("ascii"), 1)
     return atomic_write(path, data)
+
+
+SHAPE_MAX_VERTICES = 600
+"""Default vertex budget of the per-frame shape mesh (``ShapeConfig.max_vertices``)."""
+SHAPE_MAX_EDGE_M = 0.03
+"""Default longest edge of the per-frame shape mesh, metres (``ShapeConfig.max_edge_m``)."""
+
+
+def shape_mesh(
+    vertices: np.ndarray, faces: np.ndarray, max_vertices: int | None, *, max_edge: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The nominal mesh (V, 3) float32 / (F, 3) int32 for the estimator's per-frame shape: decimated by open3d's
+    quadric decimation to about ``max_vertices`` vertices where it has more (a closed mesh has ~2 faces per
+    vertex), then every edge longer than ``max_edge`` (normalised units) split by trimesh, so that it can bend
+    everywhere; the input itself where that is not smaller (or ``max_vertices`` is None)."""
+    if max_vertices is None or len(vertices) <= max_vertices or len(faces) == 0:
+        return vertices, faces
+    import open3d as o3d
+    import trimesh
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(vertices.astype(np.float64)), o3d.utility.Vector3iVector(faces)
+    )
+    small = mesh.simplify_quadric_decimation(target_number_of_triangles=2 * int(max_vertices))
+    small.remove_unreferenced_vertices()
+    v = np.asarray(small.vertices, dtype=np.float64)
+    f = np.asarray(small.triangles, dtype=np.int64)
+    if len(v) < 4 or len(f) == 0:  # a degenerate result: keep the model's mesh
+        return vertices, faces
+    v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=float(max_edge))
+    if len(v) >= len(vertices):  # no smaller than the model's own: keep that
+        return vertices, faces
+    return np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32)
+

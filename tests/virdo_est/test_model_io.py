@@ -221,3 +221,51 @@ def test_bad_code_statistics_are_refused(tmp_path: Path) -> None:
     bad.write_bytes(struct.pack("<Q", len(h)) + h + raw[8 + n :])
     with pytest.raises(ModelFileError, match="code_samples have 3 values"):
         load_model(bad)
+
+
+def test_the_per_frame_shape_mesh_is_recorded_saved_and_used_by_the_estimator(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``record_shape_meshes`` (``train`` calls it with the ``ShapeConfig`` defaults) stores the estimator's
+    decimated per-frame mesh in the model file; an estimator with those settings takes it from there and
+    decimates nothing; other settings, or a file written before, make it on loading — the same mesh."""
+    import dataclasses
+
+    import trimesh
+
+    import virdo_est.estimator as est_mod
+    from virdo_est.estimator import Estimator, EstimatorConfig, ShapeConfig
+    from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES, shape_mesh
+
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=0.8)  # 2562 vertices, normalised frame
+    m = small_model()
+    m.objects[0] = dataclasses.replace(m.objects[0], mesh_vertices=ball.vertices, mesh_faces=ball.faces)
+    old_path = save_model(m, tmp_path / "old.safetensors")  # before: no shape mesh in the file
+    m.record_shape_meshes(SHAPE_MAX_VERTICES, SHAPE_MAX_EDGE_M)
+    rec = m.objects[0]
+    assert rec.shape_vertices is not None and rec.shape_faces is not None
+    assert 0 < len(rec.shape_vertices) < len(ball.vertices)
+    m2 = load_model(save_model(m, tmp_path / "m.safetensors"))
+    got = m2.objects[0]
+    assert got.shape_params == (SHAPE_MAX_VERTICES, SHAPE_MAX_EDGE_M)
+    assert np.array_equal(got.shape_vertices, rec.shape_vertices)
+    assert np.array_equal(got.shape_faces, rec.shape_faces)
+
+    def decimate(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the estimator decimated a mesh the model file holds")
+
+    monkeypatch.setattr(est_mod, "shape_mesh", decimate)
+    est = Estimator(m2, object="sphere")
+    assert est.shape_mesh_source == "model file"
+    assert np.array_equal(est.nominal, rec.shape_vertices)
+    monkeypatch.undo()
+    other = Estimator(m2, object="sphere", config=EstimatorConfig(shape=ShapeConfig(max_vertices=300)))
+    assert other.shape_mesh_source == "computed"
+    assert len(other.nominal) < len(rec.shape_vertices)
+    before = Estimator(load_model(old_path), object="sphere")
+    assert before.shape_mesh_source == "computed"
+    assert np.array_equal(before.nominal, rec.shape_vertices)  # the same function, the same settings
+    v, f = shape_mesh(ball.vertices.astype(np.float32), ball.faces.astype(np.int32), 300, max_edge=0.6)
+    assert np.array_equal(other.nominal, v)
+    with pytest.raises(Exception, match="come together"):
+        dataclasses.replace(rec, shape_faces=None)

@@ -8,8 +8,9 @@ loading always gives float32), plus ``objects.<i>.mesh_vertices`` (V, 3) float32
 the object's training contact features, the estimator's default prior on c), ``"code_samples"`` (those
 features themselves, (n, k) as a list of lists: the estimator's cold starts), ``"fixture_box_m"`` (the box the
 gripper clamps), ``"reaction_lo_N"``, ``"reaction_hi_N"``, ``"reaction_max_N"`` (the training reactions'
-range) and ``"reaction_moment_N2"`` (their 3×3 second moment: the trained force directions)) and ``user`` (JSON of
-the caller's ``metadata``).
+range), ``"reaction_moment_N2"`` (their 3×3 second moment: the trained force directions) and ``"shape_mesh"``
+(``{"max_vertices", "max_edge_m"}``: the settings of the estimator's per-frame mesh stored as
+``objects.<i>.shape_vertices`` / ``shape_faces``)) and ``user`` (JSON of the caller's ``metadata``).
 
 Loading runs no code: the header is parsed and checked (size, offsets, format, version) before any tensor
 is built, and every problem raises :class:`ModelFileError` with one line naming the file.
@@ -87,6 +88,12 @@ def save_model(
             entry["reaction_max_N"] = float(obj.reaction_max_N)
         if obj.reaction_moment_N2 is not None:
             entry["reaction_moment_N2"] = [[float(v) for v in row] for row in obj.reaction_moment_N2]
+        if obj.shape_vertices is not None and obj.shape_faces is not None and obj.shape_params is not None:
+            tensors[f"objects.{i}.shape_vertices"] = torch.from_numpy(
+                np.ascontiguousarray(obj.shape_vertices, np.float32).copy())
+            tensors[f"objects.{i}.shape_faces"] = torch.from_numpy(
+                np.ascontiguousarray(obj.shape_faces, np.int32).copy())
+            entry["shape_mesh"] = {"max_vertices": obj.shape_params[0], "max_edge_m": obj.shape_params[1]}
         table.append(entry)
     try:
         user = json.dumps(metadata or {}, sort_keys=True)
@@ -151,6 +158,13 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
         try:
             verts = tensors.pop(f"objects.{i}.mesh_vertices").float().numpy()
             faces = tensors.pop(f"objects.{i}.mesh_faces").numpy()
+            shape = entry.get("shape_mesh")
+            shape_v = shape_f = shape_params = None
+            if shape is not None:
+                shape_v = tensors.pop(f"objects.{i}.shape_vertices").float().numpy()
+                shape_f = tensors.pop(f"objects.{i}.shape_faces").numpy()
+                mv = shape["max_vertices"]
+                shape_params = (None if mv is None else int(mv), float(shape["max_edge_m"]))
             objects.append(ObjectInfo(
                 name=str(entry["name"]), center_m=np.asarray(entry["center_m"], dtype=np.float64),
                 scale_m=float(entry["scale_m"]), mesh_vertices=verts, mesh_faces=faces,
@@ -163,6 +177,7 @@ def load_model(path: str | os.PathLike[str] | None = None) -> VirdoModel:
                 code_samples=None if entry.get("code_samples") is None else np.asarray(entry["code_samples"],
                                                                                        np.float64),
                 reaction_moment_N2=_opt_array(entry, "reaction_moment_N2"),
+                shape_vertices=shape_v, shape_faces=shape_f, shape_params=shape_params,
             ))
         except KeyError as exc:
             raise ModelFileError(f"{path}: object {i} lacks {exc.args[0]!r}") from None

@@ -50,6 +50,10 @@ class ObjectInfo:
     estimator's candidate starts of a cold solve; None in files written before they were recorded).
     reaction_moment_N2 (3, 3) float64 or None: the training reactions' second moment (1/n) Σ u uᵀ, N²: the
     force directions the model was trained on (the estimator drops a measured force's part along the others).
+    shape_vertices (V', 3) float32 normalised / shape_faces (F', 3) int32 / shape_params (max_vertices,
+    max_edge_m) or None: the estimator's per-frame mesh (:func:`virdo_est.meshing.shape_mesh` of the nominal
+    mesh, made by ``train`` with those settings), so that an estimator with the same ``ShapeConfig`` need not
+    decimate it (None in files written before they were recorded: it is made on loading).
     """
 
     name: str
@@ -65,6 +69,9 @@ class ObjectInfo:
     reaction_max_N: float | None = None  # noqa: N815 (unit suffix)
     code_samples: np.ndarray | None = None
     reaction_moment_N2: np.ndarray | None = None  # noqa: N815 (unit suffix)
+    shape_vertices: np.ndarray | None = None
+    shape_faces: np.ndarray | None = None
+    shape_params: tuple[int | None, float] | None = None
 
     def __post_init__(self) -> None:
         center = np.asarray(self.center_m, dtype=np.float64)
@@ -129,6 +136,22 @@ class ObjectInfo:
             if not (np.isfinite(self.reaction_max_N) and float(self.reaction_max_N) >= 0):
                 raise ConfigError(f"object {self.name!r}: reaction_max_N must be finite and >= 0")
             object.__setattr__(self, "reaction_max_N", float(self.reaction_max_N))
+        if (self.shape_vertices is None) != (self.shape_faces is None) or (
+                (self.shape_vertices is None) != (self.shape_params is None)):
+            raise ConfigError(f"object {self.name!r}: shape_vertices, shape_faces and shape_params come together")
+        if self.shape_vertices is not None and self.shape_faces is not None and self.shape_params is not None:
+            sv = np.asarray(self.shape_vertices, dtype=np.float32)
+            sf = np.asarray(self.shape_faces)
+            if (sv.ndim != 2 or sv.shape[1] != 3 or not np.all(np.isfinite(sv)) or sf.ndim != 2
+                    or sf.shape[1] != 3 or not np.issubdtype(sf.dtype, np.integer)
+                    or (sf.size and (sf.min() < 0 or sf.max() >= len(sv)))):
+                raise ConfigError(f"object {self.name!r}: shape_vertices (V, 3) / shape_faces (F, 3) indexing them")
+            mv, me = self.shape_params
+            if (mv is not None and int(mv) < 4) or not float(me) > 0:
+                raise ConfigError(f"object {self.name!r}: bad shape_params {self.shape_params!r}")
+            object.__setattr__(self, "shape_vertices", sv)
+            object.__setattr__(self, "shape_faces", sf.astype(np.int32))
+            object.__setattr__(self, "shape_params", (None if mv is None else int(mv), float(me)))
 
     def to_normalised(self, points_m: np.ndarray) -> np.ndarray:
         """(…, 3) metres, object frame → normalised frame, float32."""
@@ -274,6 +297,17 @@ class VirdoModel(nn.Module):
                 self.objects[idx], reaction_lo_N=u.min(axis=0), reaction_hi_N=u.max(axis=0),
                 reaction_max_N=float(np.linalg.norm(u, axis=1).max()), reaction_moment_N2=u.T @ u / len(u),
             )
+
+    def record_shape_meshes(self, max_vertices: int | None, max_edge_m: float) -> None:
+        """Set every object's ``shape_vertices`` / ``shape_faces`` / ``shape_params``: the estimator's per-frame
+        mesh for those ``ShapeConfig`` settings (:func:`virdo_est.meshing.shape_mesh`)."""
+        from virdo_est.meshing import shape_mesh
+
+        for idx, obj in enumerate(self.objects):
+            v, f = shape_mesh(np.asarray(obj.mesh_vertices, np.float32), np.asarray(obj.mesh_faces, np.int32),
+                              max_vertices, max_edge=float(max_edge_m) / obj.scale_m)
+            self.objects[idx] = replace(obj, shape_vertices=v, shape_faces=f,
+                                        shape_params=(max_vertices, float(max_edge_m)))
 
     def contact_feature(self, Q: Tensor, mask: Tensor | None = None) -> Tensor:
         """c = ReLU(fc1(PointNet(Q))) (or a leaky ReLU, ``config.contact_activation``): Q (B, Mc, 3) normalised,

@@ -19,6 +19,7 @@ import numpy as np
 
 from virdo_est.errors import ConfigError
 from virdo_est.files import atomic_write, atomic_write_figure
+from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES
 from virdo_est.model.io import save_model
 from virdo_est.training.checkpoint import _state_from_json, load_checkpoint
 from virdo_est.training.config import STAGES, TrainConfig
@@ -192,5 +193,6 @@ def train_dataset(
         if sc.reaction_N is not None:
             reactions.setdefault(sc.object_index, []).append(np.asarray(sc.reaction_N, np.float64))
     result.model.record_force_range({i: np.stack(u) for i, u in reactions.items()})
+    result.model.record_shape_meshes(SHAPE_MAX_VERTICES, SHAPE_MAX_EDGE_M)  # the estimator's default mesh
     save_model(result.model, paths["model"], metadata=summary)
     return TrainOutputs(result=result, paths=paths)
