@@ -243,7 +243,8 @@ def test_the_per_frame_shape_mesh_is_recorded_saved_and_used_by_the_estimator(
     old_path = save_model(m, tmp_path / "old.safetensors")  # before: no shape mesh in the file
     m.record_shape_meshes(SHAPE_MAX_VERTICES, SHAPE_MAX_EDGE_M)
     rec = m.objects[0]
-    assert rec.shape_vertices is not None and rec.shape_faces is not None
+    assert rec.shape_vertices is not None
+    assert rec.shape_faces is not None
     assert 0 < len(rec.shape_vertices) < len(ball.vertices)
     m2 = load_model(save_model(m, tmp_path / "m.safetensors"))
     got = m2.objects[0]
@@ -267,5 +268,6 @@ def test_the_per_frame_shape_mesh_is_recorded_saved_and_used_by_the_estimator(
     assert np.array_equal(before.nominal, rec.shape_vertices)  # the same function, the same settings
     v, f = shape_mesh(ball.vertices.astype(np.float32), ball.faces.astype(np.int32), 300, max_edge=0.6)
     assert np.array_equal(other.nominal, v)
+    assert np.array_equal(other.faces, f)
     with pytest.raises(Exception, match="come together"):
         dataclasses.replace(rec, shape_faces=None)
