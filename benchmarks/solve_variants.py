@@ -60,9 +60,9 @@ def main() -> None:
         loaded, u_true, surface = z["frame_loaded"], z["reaction_N"], z["surface_points_m"]
     model = load_model(args.model)
     base = EstimatorConfig()
-    rng = np.random.default_rng(0)
 
     def run(cfg: EstimatorConfig, *, true_force: bool = False, whole: bool = False) -> str:
+        rng = np.random.default_rng(0)  # every variant draws the same whole-surface points
         est = Estimator(model, object=name, config=cfg)
         nn = int(np.argmin(np.linalg.norm(est.nominal_m - nominal_true[tip], axis=1)))
         err, ref, iters = [], [], 0

@@ -496,10 +496,10 @@ class Estimator:
         self.shape_mesh_source: Literal["model file", "computed"] = "computed"
         """Where the per-frame mesh came from: the model file (``ObjectInfo.shape_vertices``, made by ``train``
         with these ``ShapeConfig`` settings) or decimated here."""
-        if (self.info.shape_params is not None and self.info.shape_vertices is not None
-                and self.info.shape_faces is not None
-                and self.info.shape_params == (sc.max_vertices, float(sc.max_edge_m))):
-            self.nominal, self.faces = self.info.shape_vertices, self.info.shape_faces
+        stored_v, stored_f = self.info.shape_vertices, self.info.shape_faces  # (ObjectInfo keeps them together)
+        if self.info.shape_params == (sc.max_vertices, float(sc.max_edge_m)) and stored_v is not None \
+                and stored_f is not None:
+            self.nominal, self.faces = stored_v, stored_f
             self.shape_mesh_source = "model file"
         else:
             self.nominal, self.faces = shape_mesh(full, np.asarray(self.info.mesh_faces, dtype=np.int32),
@@ -701,7 +701,8 @@ class Estimator:
         cands = np.repeat(prior.mean[None, :], 1 + len(self._cold_codes), axis=0)
         cands[1:, : self.k] = self._cold_codes
         _, rho = robust_weights(prob.evaluate_many(cands) / lm.noise_sigma, lm.robust, lm.robust_scale)
-        costs = rho.sum(axis=1) + np.array([prior.cost(c) for c in cands])
+        d = cands - prior.mean
+        costs = rho.sum(axis=1) + 0.5 * np.einsum("bi,ij,bj->b", d, prior.precision, d)  # + prior.cost of each
         return cands[int(np.argmin(costs))].copy()  # the first of equal costs: the prior mean before any code
 
     def envelope_distance(self, c: np.ndarray) -> float:

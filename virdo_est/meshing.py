@@ -415,4 +415,3 @@ def shape_mesh(
     if len(v) >= len(vertices):  # no smaller than the model's own: keep that
         return vertices, faces
     return np.asarray(v, dtype=np.float32), np.asarray(f, dtype=np.int32)
-

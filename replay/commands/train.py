@@ -65,8 +65,7 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
     for stage, n in res.epochs_run.items():
         best = res.best_val.get(stage, math.nan)
         best_text = f"{best:.3e}" if math.isfinite(best) else "n/a"
-        dm = res.config.validation.deform_metric
-        metric = "CD" if stage == "nominal" or dm == "cd" else {"surface": "surface error"}.get(dm, f"{dm} error")
+        metric = res.config.validation.metric_name(stage)
         click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation {metric} "
                    f"{best_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
     click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")

@@ -234,17 +234,23 @@ def test_readme_example_runs(
     assert virdo_est.Estimator is Estimator
 
 
-def test_shape_matches_the_models_deformed_positions_from_any_start(model: VirdoModel) -> None:
-    est = Estimator(model, object="ball", config=EstimatorConfig(shape=ShapeConfig(tol=1e-5)))  # tight: see below
-    rng = np.random.default_rng(4)
-    c = rng.normal(0, 0.1, K)
+def _reference_shape(model: VirdoModel, est: Estimator, c: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The model's own float64 inverse deformation of the estimator's mesh at c and U, to 1e-7: (vertices in
+    metres, whether it converged)."""
     with torch.no_grad():
         theta_d = model.deform_params_from_contact(
             torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
         )
         ref, report = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_d, tol=1e-7)
-    assert report.converged
-    ref_m = model.objects[0].to_metres(ref[0].numpy())
+    return model.objects[0].to_metres(ref[0].numpy()), bool(report.converged)
+
+
+def test_shape_matches_the_models_deformed_positions_from_any_start(model: VirdoModel) -> None:
+    est = Estimator(model, object="ball", config=EstimatorConfig(shape=ShapeConfig(tol=1e-5)))  # tight: see below
+    rng = np.random.default_rng(4)
+    c = rng.normal(0, 0.1, K)
+    ref_m, converged = _reference_shape(model, est, c)
+    assert converged
     assert np.abs(ref_m - est.nominal_m).max() > 1e-3  # a real deformation
     cold, defl, ok = est.shape_from_latent(c, U)
     assert ok
@@ -256,12 +262,7 @@ def test_shape_matches_the_models_deformed_positions_from_any_start(model: Virdo
     assert np.allclose(defl, cold - est.nominal_m)
     # the next frame (c moved a little): the previous frame's Jacobian is reused (chord steps), same answer
     c2 = c + rng.normal(0, 0.02, K)
-    with torch.no_grad():
-        theta_2 = model.deform_params_from_contact(
-            torch.as_tensor(c2, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
-        )
-        ref2, _ = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_2, tol=1e-7)
-    ref2_m = model.objects[0].to_metres(ref2[0].numpy())
+    ref2_m, _ = _reference_shape(model, est, c2)
     assert np.abs(ref2_m - ref_m).max() > 10 * tol_m
     stale = est._last_jinv
     assert stale is not None
@@ -296,13 +297,8 @@ def test_shape_fallback_goes_on_from_the_chord_result_at_the_unconverged_vertice
     assert 0 < n_left < len(est.nominal)  # only the vertices the chord iteration left above the tolerance
     assert started  # from where it left them
     monkeypatch.setattr(model, "deformed_positions", real)
-    with torch.no_grad():
-        theta_d = model.deform_params_from_contact(
-            torch.as_tensor(c, dtype=torch.float32)[None], torch.as_tensor(U, dtype=torch.float32)[None], [0]
-        )
-        ref, report = model.deformed_positions(torch.as_tensor(est.nominal)[None], theta_d, tol=1e-7)
-    assert report.converged
-    ref_m = model.objects[0].to_metres(ref[0].numpy())
+    ref_m, converged = _reference_shape(model, est, c)
+    assert converged
     # float32 vertices: a few float32 ulps of the normalised frame above the 1e-6 tolerance, in metres
     assert np.abs(verts - ref_m).max() < 1e-5 * model.objects[0].scale_m
 

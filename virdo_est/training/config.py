@@ -63,6 +63,12 @@ class StageConfig:
     lr_final_rel: float = 1.0
     """The learning rate falls from ``lr`` to ``lr_final_rel × lr`` along a half cosine over the stage's epoch
     cap (:meth:`schedule`), set at the start of each epoch (a resumed run continues it); 1 = constant."""
+    losses: LossWeights = field(default_factory=LossWeights)
+    """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.lr_final_rel <= 1:
+            raise ConfigError(f"stage config: lr_final_rel must be in (0, 1], got {self.lr_final_rel!r}")
 
     def schedule(self, n_scenes: int, *, held_out: bool = True) -> tuple[int, int]:
         """(epoch cap, validate every this many epochs) for a stage of ``n_scenes`` scenes (``held_out``: its
@@ -74,6 +80,7 @@ class StageConfig:
             epochs = max(epochs, -(-self.min_steps // steps_per_epoch))
         every = max(self.val_every, -(-self.val_every_steps // steps_per_epoch))
         return epochs, every
+
     def lr_factor(self, epoch: int, max_epochs: int) -> float:
         """The learning rate's fraction of ``lr`` in epoch ``epoch`` (0-based) of a stage capped at
         ``max_epochs``: 1 at the start, ``lr_final_rel`` in the last epoch (a half cosine between)."""
@@ -82,12 +89,15 @@ class StageConfig:
         t = min(1.0, max(0.0, epoch / (max_epochs - 1)))
         return self.lr_final_rel + (1.0 - self.lr_final_rel) * 0.5 * (1.0 + math.cos(math.pi * t))
 
-    def __post_init__(self) -> None:
-        if not 0 < self.lr_final_rel <= 1:
-            raise ConfigError(f"stage config: lr_final_rel must be in (0, 1], got {self.lr_final_rel!r}")
 
-    losses: LossWeights = field(default_factory=LossWeights)
-    """Loss weights of this stage (Chamfer and minimal-correction terms are used by ``deform`` only)."""
+DEFORM_METRICS: dict[str, tuple[str, str]] = {
+    "surface": ("surface error", "on-surface |SDF|"),
+    "correspondence": ("correspondence error", "correspondence error"),
+    "deflection": ("deflection error", "relative deflection error"),
+    "cd": ("CD", "CD (normalised²)"),
+}
+"""The deformation stage's validation metrics (``ValidationConfig.deform_metric``): (the train command's short
+name, the loss plot's title)."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +122,11 @@ class ValidationConfig:
 
     deflection_top: float = 0.05
     """See ``deform_metric`` (``deflection``)."""
+
+    def metric_name(self, stage: str, *, long: bool = False) -> str:
+        """The name of a stage's validation metric: the CD for the nominal stage, else ``deform_metric``'s
+        (:data:`DEFORM_METRICS`; ``long``: as the loss plot titles it)."""
+        return DEFORM_METRICS["cd" if stage == "nominal" else self.deform_metric][1 if long else 0]
     resolution: int = 128
     """Grid points per axis (evaluated narrow-band; the built-in tools are ~0.02–0.08 thick, normalised)."""
     max_scenes: int = 6
@@ -120,8 +135,8 @@ class ValidationConfig:
     """Subsample both clouds to at most this many points (seeded)."""
 
     def __post_init__(self) -> None:
-        if self.deform_metric not in ("surface", "correspondence", "deflection", "cd"):
-            raise ConfigError("validation.deform_metric must be 'surface', 'correspondence', 'deflection' or 'cd', "
+        if self.deform_metric not in DEFORM_METRICS:
+            raise ConfigError(f"validation.deform_metric must be one of {', '.join(map(repr, DEFORM_METRICS))}, "
                               f"got {self.deform_metric!r}")
         if not 0 < self.deflection_top <= 1:
             raise ConfigError(f"validation.deflection_top must be in (0, 1], got {self.deflection_top!r}")

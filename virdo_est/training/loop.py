@@ -115,6 +115,7 @@ def train(
         st = config.stage(stage)
         max_epochs, val_every = st.schedule(len(scenes), held_out=stage == "deform" and bool(data.val))
         optimizer = _make_optimizer(model, stage, config)
+        base_lrs = [lr for _, _, lr in _trainable(model, stage, config)]  # the decay's reference, per group
         best_state: dict[str, Tensor] | None = None
         if resumed is not None and state.stage == stage:
             meta, tensors = resumed
@@ -134,8 +135,7 @@ def train(
                 epoch = state.epoch
                 t0 = time.perf_counter()
                 lr_factor = st.lr_factor(epoch, max_epochs)
-                for group, (_, _, base_lr) in zip(optimizer.param_groups, _trainable(model, stage, config),
-                                                  strict=True):
+                for group, base_lr in zip(optimizer.param_groups, base_lrs, strict=True):
                     group["lr"] = base_lr * lr_factor
                 rng = np.random.default_rng([config.seed, STAGES.index(stage), epoch])
                 order = rng.permutation(len(scenes))

@@ -22,7 +22,7 @@ from virdo_est.files import atomic_write, atomic_write_figure
 from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES
 from virdo_est.model.io import save_model
 from virdo_est.training.checkpoint import _state_from_json, load_checkpoint
-from virdo_est.training.config import STAGES, TrainConfig
+from virdo_est.training.config import STAGES, TrainConfig, ValidationConfig
 from virdo_est.training.data import training_data_from_dataset
 from virdo_est.training.loop import train
 from virdo_est.training.results import EpochRecord, TrainResult
@@ -53,9 +53,7 @@ def write_loss_curves(history: Sequence[EpochRecord], csv_path: Path, png_path: 
         rows = [r for r in history if r.stage == stage]
         ax, axv = axes[0][j], axes[1][j]
         ax.set_title(f"stage {stage}: loss terms")
-        metric = ("CD (normalised²)" if stage == "nominal" or deform_metric == "cd"
-                  else {"surface": "on-surface |SDF|", "correspondence": "correspondence error",
-                     "deflection": "relative deflection error"}[deform_metric])
+        metric = ValidationConfig(deform_metric=deform_metric).metric_name(stage, long=True)
         axv.set_title(f"stage {stage}: validation {metric}")
         if rows:
             ep = [r.epoch for r in rows]

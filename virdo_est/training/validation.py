@@ -99,12 +99,11 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                 c = model.contact_feature(torch.from_numpy(np.asarray(scene.contact_points))[None])
                 u = torch.from_numpy(np.asarray(scene.reaction_N, np.float32))[None]
                 theta_d = model.deform_params(model.force_code(c, u), obj, u)
+                x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
                 if vc.deform_metric == "surface":
-                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]
                     cds.append(float(model.sdf_deformed(x, theta_o, theta_d).abs().mean()))
                     continue
-                if vc.deform_metric in ("correspondence", "deflection"):  # D at each deformed node against
-                    x = torch.from_numpy(np.ascontiguousarray(scene.surface_nodes, np.float32))[None]  # its nominal
+                if vc.deform_metric in ("correspondence", "deflection"):  # D at each node against its nominal
                     target = np.asarray(data.nominal[scene.object_index].surface_nodes, np.float32)
                     if target.shape != tuple(x.shape[1:]):
                         raise ConfigError(f"validation: {scene.name or 'a scene'} has {x.shape[1]} surface nodes, "
