@@ -13,7 +13,8 @@ Per object, one sequence (``virdo_est.sequences.dataset_sequence``, as ``benchma
 
 Variants: ``guarded`` (EstimatorConfig()), ``unguarded`` (no trust region, envelope or fit check, Huber loss:
 the estimator before issue 14, except the mesh step's caps), ``huber`` (the guards with the Huber loss), and
-``noiseX`` (the guards with the residual scale X mm for every tool, ``SolverConfig.noise_m``).
+``noiseX`` (the guards with the residual scale X mm for every tool, ``SolverConfig.noise_m``), ``adaptX``
+(``SolverConfig.noise_adapt`` X; ``adaptnone``: the configured scale throughout, the estimator before it).
 Per variant: CD ×10³ (normalised, 3000 samples a side, frames not flagged and flagged alike: a flagged frame's
 shape is the prediction), tip error (mm), flags by reason, the step's wall time (median / max, ms; max/median),
 and the work counters (solver linearisations + mesh Newton iterations: median / max).
@@ -98,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     for v in args.variants.split(","):  # noiseX: the guarded estimator with SolverConfig.noise_m = X mm
         if v.startswith("noise"):
             variants[v] = EstimatorConfig(solver=SolverConfig(noise_m=float(v[5:]) * 1e-3))
+        if v.startswith("adapt"):  # adaptX: SolverConfig.noise_adapt = X ("adaptnone": the configured σ throughout)
+            variants[v] = EstimatorConfig(solver=SolverConfig(noise_adapt=None if v == "adaptnone" else float(v[5:])))
     variants = {k: v for k, v in variants.items() if k in args.variants.split(",")}
     rng = np.random.default_rng(args.seed)
     seqs = {}

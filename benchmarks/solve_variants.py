@@ -84,14 +84,21 @@ def main() -> None:
         return replace(base, solver=replace(base.solver, lm=replace(base.solver.lm, step_tolerance=step,
                                                                       cost_tolerance=cost)))
 
+    def cold(cfg: EstimatorConfig, *, no_filter: bool = False) -> EstimatorConfig:
+        cfg = replace(cfg, solver=replace(cfg.solver, warm_start="cold"))
+        return replace(cfg, filter=replace(cfg.filter, enabled=False)) if no_filter else cfg
+
     acc = rep.accuracy or {}
     print(f"{args.log}: {len(frames)} frames; the replay's tip error "
           f"{100 * float(acc.get('tip_deflection_err_frac', float('nan'))):.1f} %")
     for label, cfg, kw in [("default", base, {}), ("tol 1.0/0.5", tol(1.0, 0.5), {}),
                            ("tol 0.1/0.05", tol(0.1, 0.05), {}), ("true force", base, {"true_force": True}),
                            ("whole surface", base, {"whole": True}),
-                           ("both", base, {"true_force": True, "whole": True})]:
-        print(f"  {label:<14} {run(cfg, **kw)}")
+                           ("both", base, {"true_force": True, "whole": True}),
+                           ("cold", cold(base), {}), ("cold, no filter", cold(base, no_filter=True), {}),
+                           ("cold, no filter, tol 0.1/0.05", cold(tol(0.1, 0.05), no_filter=True), {}),
+                           ("no filter", replace(base, filter=replace(base.filter, enabled=False)), {})]:
+        print(f"  {label:<30} {run(cfg, **kw)}")
 
 
 if __name__ == "__main__":

@@ -63,7 +63,7 @@ from virdo_est.infer import (
     LMConfig,
     SolveResult,
     VirdoLatentProblem,
-    robust_weights,
+    best_start,
 )
 from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES, shape_mesh
 from virdo_est.model import HypoParams, ObjectInfo, VirdoModel
@@ -140,18 +140,18 @@ class SolverConfig:
     method: Literal["lm", "gauss_newton", "adam"] = "lm"
     """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
     lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy"))
-    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence
-    falls off for far points (fingers, table, clutter) where Huber's stays constant. Measured with the shipped
-    (linear-head) model on held-out sequences (``benchmarks/estimator_guards.py --frames 60``): with 30 % such
-    points (``--objects spatula,slotted_turner,pole --outliers 0.3 --variants guarded,huber``) Cauchy took a
-    median of 2–3 linearisations and mesh iterations a frame against Huber's 4–7, with tip errors 1.35 / 1.81 /
-    1.58 mm against 1.52 / 1.79 / 1.97 (CD ×10³ 0.29 / 0.38 / 0.08 with both); on clean clouds of the six tools
-    Huber is a little better (mean CD ×10³ 0.228 against 0.232, tip error 1.32 against 1.41 mm). A model
-    frame of ``tests/virdo_est/test_estimator_guards.py`` moves 0.006 mm with 30 % outliers under Cauchy, 0.23
-    mm under Huber. (With the former paper-head model the outlier sequences gave CD 0.31 / 0.41 / 0.14 against
-    Huber's 0.36 / 0.45 / 0.17.) The noise scale stays ``noise_sigma`` in normalised units (0.6–1.05 mm on
-    these tools): with the former model ``noise_m`` 0.5 or 1.0 mm for every tool gave mean CDs 0.286 / 0.287
-    against 0.279 on four of them (``--objects spatula,slotted_turner,pole,spoon --variants
+    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence falls
+    off for far points (fingers, table, clutter) where Huber's stays constant. Measured with the shipped (linear-head)
+    model on held-out sequences (``benchmarks/estimator_guards.py --frames 60``): with 30 % such points (``--objects
+    spatula,slotted_turner,pole --outliers 0.3 --variants guarded,huber``) Cauchy took a median of 2–3 linearisations
+    and mesh iterations a frame against Huber's 4–7, with tip errors 1.35 / 1.81 / 1.58 mm against 1.52 / 1.79 / 1.97
+    (CD ×10³ 0.29 / 0.38 / 0.08 with both); on clean clouds of the six tools Huber is a little better (mean CD ×10³
+    0.228 against 0.232, tip error 1.32 against 1.41 mm). A model frame of ``tests/virdo_est/test_estimator_guards.py``
+    moves 0.006 mm with 30 % outliers under Cauchy, 0.23 mm under Huber. (With the former paper-head model the outlier
+    sequences gave CD 0.31 / 0.41 / 0.14 against Huber's 0.36 / 0.45 / 0.17.) The configured noise scale is
+    ``noise_sigma`` in normalised units (0.6–1.05 mm on these tools; the first frame's σ and the upper bound of the
+    adapted one, ``noise_adapt``): with the former model ``noise_m`` 0.5 or 1.0 mm for every tool gave mean CDs 0.286 /
+    0.287 against 0.279 on four of them (``--objects spatula,slotted_turner,pole,spoon --variants
     guarded,noise0.5,noise1.0``)."""
     adam: AdamConfig = field(default_factory=AdamConfig)
     """Settings of the Adam baseline."""
@@ -201,7 +201,32 @@ class SolverConfig:
     """… and whenever a warm solve's residual exceeds this × the running mean of the recent residuals.
     None: never on the residual."""
 
+    noise_adapt: float | None = 2.0
+    """Adapt the noise scale σ to the stream: each LM / Gauss–Newton solve uses ``noise_adapt`` × the median of
+    the residual scales fitted by the last ``noise_window`` accepted solves (``SolveResult.noise_sigma``, the
+    robust σ̂ of ``LMConfig.covariance_scale="estimate"``), at most the configured σ (``lm.noise_sigma`` or
+    ``noise_m``: the first frame's) and at least ``noise_floor_rel`` × it. None: the configured σ throughout.
+    σ weighs the points against the prior on c: a σ many times the residuals the model actually leaves lets the
+    prior pull every estimate toward the training codes' mean (a smaller deflection). Measured on the user-tool
+    sessions of ``benchmarks/user_tools.py`` (their final models, fixed σ): the fitted σ̂ was 0.04 / 0.10 /
+    0.08 mm (fork, blade, spatula) against the configured 0.6–0.8 mm; on the built-in tools' held-out
+    sequences with the shipped model (``benchmarks/estimator_guards.py --objects spatula,slotted_turner,pole
+    --frames 60 --variants adaptnone,adapt1,guarded,adapt4``) the tip errors were 1.41 / 1.51 / 1.53 mm with the
+    configured σ, 1.25 / 1.37 / 1.53 at 1×, 1.24 / 1.37 / 1.53 at 2× and 1.35 / 1.62 / 1.53 at 4× the fitted
+    scale (CD ×10³ within 0.005 of each other), for 1.5–3× the solver's work; with 30 % outliers (``--outliers
+    0.3``) the same as the configured σ (the robust scale fit sees through them)."""
+    noise_window: int = 15
+    """See ``noise_adapt``."""
+    noise_floor_rel: float = 0.02
+    """See ``noise_adapt``."""
+
     def __post_init__(self) -> None:
+        if self.noise_adapt is not None and not (math.isfinite(self.noise_adapt) and self.noise_adapt > 0):
+            raise ConfigError(f"solver config: noise_adapt must be > 0 or None, got {self.noise_adapt}")
+        if self.noise_window < 1:
+            raise ConfigError(f"solver config: noise_window must be >= 1, got {self.noise_window}")
+        if not 0 < self.noise_floor_rel <= 1:
+            raise ConfigError(f"solver config: noise_floor_rel must be in (0, 1], got {self.noise_floor_rel}")
         if self.reanchor_every is not None and self.reanchor_every < 1:
             raise ConfigError(f"solver config: reanchor_every must be >= 1 or None, got {self.reanchor_every}")
         if self.reanchor_residual_ratio is not None and not self.reanchor_residual_ratio > 1:
@@ -552,7 +577,9 @@ class Estimator:
         if g.trust_radius is not None and lm.trust_radius is None:
             lm = replace(lm, trust_radius=g.trust_radius)
         self.lm_config = lm
-        """The LM settings the solves use (``SolverConfig.lm`` with ``noise_m`` and the guard's trust radius)."""
+        """The LM settings the solves use (``SolverConfig.lm`` with ``noise_m`` and the guard's trust radius);
+        with ``SolverConfig.noise_adapt`` its ``noise_sigma`` follows the stream (:attr:`noise_sigma`)."""
+        self._lm_base = lm
         self._envelope: tuple[np.ndarray, np.ndarray] | None = None
         if code_mean is not None and code_std is not None:
             floor = max(g.envelope_std_floor, g.envelope_std_rel_floor * float(np.mean(code_std)))
@@ -562,6 +589,18 @@ class Estimator:
             factor = 3.0 if getattr(model.config, "deform_head", "paper") == "linear" else 1.0
         self.force_range_factor = float(factor)
         """The force-range factor in use (``GuardConfig.force_range_factor``, or the model's default)."""
+        self._build_solvers(lm)
+        self.reset()
+
+    def _set_noise(self, sigma: float) -> None:
+        """Use the noise scale σ (normalised units) in the solves from now on."""
+        self.lm_config = replace(self.lm_config, noise_sigma=sigma)
+        for solver in {id(x): x for x in (self._solver, self._warm_solver)}.values():
+            if isinstance(solver, LevenbergMarquardtSolver):  # Gauss–Newton too (a subclass)
+                solver.config = replace(solver.config, noise_sigma=sigma)
+
+    def _build_solvers(self, lm: LMConfig) -> None:
+        s = self.config.solver
         if s.method == "adam":
             self._solver: LatentSolver = AdamSolver(s.adam)
         elif s.method == "gauss_newton":
@@ -572,13 +611,31 @@ class Estimator:
         if s.method != "adam" and s.warm_max_iterations is not None:
             warm_lm = replace(lm, max_iterations=min(s.warm_max_iterations, lm.max_iterations))
             self._warm_solver = (GaussNewtonSolver if s.method == "gauss_newton" else LevenbergMarquardtSolver)(warm_lm)
-        self.reset()
+
+    @property
+    def noise_sigma(self) -> float:
+        """The noise scale σ the next solve uses (normalised SDF units; ``SolverConfig.noise_adapt``)."""
+        return self.lm_config.noise_sigma
+
+    def _adapt_noise(self, res: SolveResult) -> None:
+        """After an accepted solve: σ from the recent solves' fitted residual scales (``noise_adapt``)."""
+        s = self.config.solver
+        if s.noise_adapt is None or s.method == "adam" or not (math.isfinite(res.noise_sigma) and res.noise_sigma > 0):
+            return
+        self._noise_fits.append(float(res.noise_sigma))
+        del self._noise_fits[: -s.noise_window]
+        top = self._lm_base.noise_sigma
+        sigma = min(top, max(s.noise_floor_rel * top, s.noise_adapt * float(np.median(self._noise_fits))))
+        if sigma != self.lm_config.noise_sigma:
+            self._set_noise(sigma)
 
     def reset(self) -> None:
         """Forget every frame (a new sequence)."""
         self._warm = False
         self._since_cold = 0
         self._residual_ema: float | None = None
+        self._noise_fits: list[float] = []  # the fitted residual scales of the recent accepted solves
+        self._set_noise(self._lm_base.noise_sigma)
         self.filter = LatentFilter(self.k, self.config.filter) if self.config.filter.enabled else None
         self._records: list[_FrameRecord] = []
         self._last_c: np.ndarray | None = None
@@ -695,15 +752,7 @@ class Estimator:
     def _cold_start(self, prob: VirdoLatentProblem, prior: LatentPrior) -> np.ndarray:
         """A cold solve's start (``SolverConfig.cold_starts``): the prior mean, or the training code (its force
         part the prior's, when the force is estimated too) with the lowest robust cost on this frame."""
-        if len(self._cold_codes) == 0:
-            return prior.mean.copy()
-        lm = self.lm_config
-        cands = np.repeat(prior.mean[None, :], 1 + len(self._cold_codes), axis=0)
-        cands[1:, : self.k] = self._cold_codes
-        _, rho = robust_weights(prob.evaluate_many(cands) / lm.noise_sigma, lm.robust, lm.robust_scale)
-        d = cands - prior.mean
-        costs = rho.sum(axis=1) + 0.5 * np.einsum("bi,ij,bj->b", d, prior.precision, d)  # + prior.cost of each
-        return cands[int(np.argmin(costs))].copy()  # the first of equal costs: the prior mean before any code
+        return best_start(prob, prior, self._cold_codes, self.lm_config)
 
     def envelope_distance(self, c: np.ndarray) -> float:
         """Distance of a code c (k,) from the training codes' mean in their stds (each floored as
@@ -753,7 +802,9 @@ class Estimator:
             v0, r, J = lin  # first order from the solve's last linearisation (its final step is small)
             n = prob.num_data
             rr = r[:n] + J[:n] @ (np.asarray(res.c, np.float64) - v0)
-            inliers = float(np.mean(np.abs(rr) <= self.lm_config.robust_scale * self.lm_config.noise_sigma))
+            # against the configured σ (the sensor's noise), not the adapted one: a fit tighter than the sensor's
+            # noise on most points must not make the rest count as misfits
+            inliers = float(np.mean(np.abs(rr) <= self._lm_base.robust_scale * self._lm_base.noise_sigma))
         if g.envelope_sigma is not None and dist > g.envelope_sigma:
             bound = " (on the trust-region bound)" if "bound" in res.message else ""
             return (EstimateStatus.OUT_OF_ENVELOPE,
@@ -996,6 +1047,7 @@ class Estimator:
             # the running residual of accepted solves (a rejected cloud must not raise the re-anchoring bar)
             ema = self._residual_ema
             self._residual_ema = res.residual if ema is None else 0.8 * ema + 0.2 * res.residual
+            self._adapt_noise(res)
         if w.guard is not None:  # not fused; the shape: the prediction, under the last in-range force
             ok = False
             if w.guard[0] is EstimateStatus.FORCE_OUT_OF_RANGE:

@@ -456,6 +456,22 @@ class LevenbergMarquardtSolver:
         )
 
 
+def best_start(problem: LatentProblem, prior: LatentPrior, codes: np.ndarray, config: LMConfig) -> np.ndarray:
+    """A cold solve's start: whichever of the prior mean and ``codes`` (n, k) — the object's training codes;
+    a variable longer than k (a jointly estimated force) takes the rest from the prior mean — has the lowest
+    robust cost (``config``'s loss and σ, plus the prior's) on ``problem``, one batched residual evaluation;
+    the prior mean among equal costs."""
+    codes = np.asarray(codes, np.float64).reshape(len(codes), -1) if len(codes) else np.zeros((0, 0))
+    if len(codes) == 0:
+        return prior.mean.copy()
+    cands = np.repeat(prior.mean[None, :], 1 + len(codes), axis=0)
+    cands[1:, : codes.shape[1]] = codes
+    _, rho = robust_weights(problem.evaluate_many(cands) / config.noise_sigma, config.robust, config.robust_scale)
+    d = cands - prior.mean
+    costs = rho.sum(axis=1) + 0.5 * np.einsum("bi,ij,bj->b", d, prior.precision, d)  # + prior.cost of each
+    return cands[int(np.argmin(costs))].copy()
+
+
 class GaussNewtonSolver(LevenbergMarquardtSolver):
     """Gauss–Newton: :class:`LevenbergMarquardtSolver` without initial damping (damped on failed steps)."""
 

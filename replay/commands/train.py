@@ -57,6 +57,7 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
         "stopped_early": res.stopped_early,
         "deform_head": res.config.model.deform_head,
         "warnings": list(res.warnings),
+        "estimate_check": outputs.estimate_check,
     }
     if as_json:
         click.echo(json.dumps(summary, indent=2))
@@ -68,6 +69,11 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
         metric = res.config.validation.metric_name(stage)
         click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation {metric} "
                    f"{best_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
+    check = outputs.estimate_check
+    if check is not None:
+        click.echo(f"  estimator check: c solved from the surface of the {int(check['scenes'])} validation scenes "
+                   f"bends their most displaced nodes {100 * check['mean']:.0f} % off "
+                   f"(worst {100 * check['max']:.0f} %)")
     click.echo(f"  loss curves: {outputs.paths['csv']}, {outputs.paths['png']}; config: {outputs.paths['config']}")
     for line in res.warnings:
         click.echo(f"  warning: {line}", err=True)

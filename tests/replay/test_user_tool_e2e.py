@@ -10,6 +10,7 @@ no calibration file and no option beyond the object frame. Ground truth is the s
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,11 @@ def blade_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, s
     # one-tool dataset (8 spec loads, 28 blended ones to train on and 14 to validate on), 2 idle cores
     r = runner.invoke(main, ["train", str(data), "--out", str(model), "--no-progress", "--steps", "600"])
     assert r.exit_code == 0, r.output
+    # the estimator check: c solved from each validation blend's FEM surface, its deflection against the FEM's at
+    # the most displaced nodes (measured 2026-12-24: 9 %, the worst blend 18 %)
+    check = re.search(r"estimator check: .* validation scenes bends their most displaced nodes (\d+) % off", r.output)
+    assert check is not None, r.output
+    assert int(check.group(1)) < 30, r.output
     return data, model, tool.name
 
 

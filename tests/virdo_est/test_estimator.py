@@ -8,6 +8,7 @@ whose generated weights are fixed to a nearly round level-set function (≈ |y| 
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import torch
 import trimesh
 
 import virdo_est
-from virdo_est.errors import VirdoError
+from virdo_est.errors import ConfigError, VirdoError
 from virdo_est.estimator import (
     EstimateStatus,
     Estimator,
@@ -523,3 +524,39 @@ def test_a_history_without_shapes_gives_the_same_estimates_and_smoothing(model: 
         assert b.vertices_m.shape == (V, 3)
         assert np.abs(a.vertices_m - b.vertices_m).max() < 2e-3 * scale
     assert np.abs(sm_full[-1].deflection_m).max() > 10 * 2e-3 * scale  # the shapes compared do bend
+
+
+def test_the_noise_scale_follows_the_residuals_of_the_stream(model: VirdoModel) -> None:
+    """``SolverConfig.noise_adapt``: σ becomes 2 × the residual scale the solves fit (points drawn with SDF noise
+    1e-3: σ̂ ≈ 1e-3, so σ ≈ 2e-3; ±30 % for the median of 15 robust scale fits of 150 points), never above the
+    configured σ (noise 1e-2 keeps the configured 5e-3) nor below its floor (exact points: 2 % of it); reset
+    restores the configured one. Against the known codes, the adapted σ, whose weight on the points is (5/2)²
+    the fixed one's against the same prior, recovers them better than the fixed σ."""
+    rng = np.random.default_rng(4)
+    T = 30
+    codes = smooth_codes(T, rng, amp=0.15)
+    prior = SolverConfig(prior_mean=0.0, prior_std=0.1, reanchor_every=None)
+
+    def run(noise: float, adapt: float | None) -> tuple[Estimator, float]:
+        seq = model_sequence(model, "ball", codes, np.tile(U, (T, 1)), n_points=150, noise_sigma=noise,
+                             rng=np.random.default_rng(5))
+        cfg = EstimatorConfig(solver=dataclasses.replace(prior, noise_adapt=adapt), filter=FilterConfig(enabled=False))
+        est = Estimator(model, object="ball", config=cfg)
+        out = est.run([(f.points_m, f.force_N, f.t_ns) for f in seq])
+        assert all(e.status is EstimateStatus.OK for e in out)
+        return est, float(np.sqrt(np.mean((np.array([e.latent for e in out]) - codes) ** 2)))
+
+    configured = LMConfig().noise_sigma
+    adapted, err_adapted = run(1e-3, 2.0)
+    assert 1.4e-3 < adapted.noise_sigma < 2.6e-3, adapted.noise_sigma
+    fixed, err_fixed = run(1e-3, None)
+    assert fixed.noise_sigma == configured
+    assert err_adapted < 0.8 * err_fixed, (err_adapted, err_fixed)
+    noisy, _ = run(1e-2, 2.0)
+    assert noisy.noise_sigma == configured
+    exact, _ = run(0.0, 2.0)
+    assert exact.noise_sigma == pytest.approx(SolverConfig().noise_floor_rel * configured)
+    exact.reset()
+    assert exact.noise_sigma == configured
+    with pytest.raises(ConfigError, match="noise_adapt"):
+        SolverConfig(noise_adapt=0.0)

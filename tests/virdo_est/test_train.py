@@ -492,3 +492,52 @@ def test_correspondence_validation_is_the_deformation_fields_error_at_the_nodes(
     bad = dataclasses.replace(small, val=[dataclasses.replace(scene, surface_nodes=scene.surface_nodes[:-1])])
     with pytest.raises(ConfigError, match="same nodes in the same order"):
         validate(model, "deform", bad, cfg, 0)
+
+
+def test_estimate_validation_is_the_deflection_error_of_the_code_solved_from_the_surface() -> None:
+    """``deform_metric="estimate"``: c solved from a scene's surface (cold, from the training codes, the true
+    force), its deflection at the most displaced nodes against the scene's. A scene the model makes itself — at a
+    training code, or at a code between them — comes back within 3 % / 5 % (the LM's tight tolerance and the
+    prior's pull); one displaced twice as far, or half as far, as the model can at that force comes back with
+    about half / all of it missing (this model's D hardly changes with c: its codes' std is 0.002)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_estimator import U, make_model
+
+    from virdo_est.training.validation import estimated_deflection_error, validate
+
+    model = make_model()
+    p = np.asarray(model.objects[0].mesh_vertices, np.float32)
+    rng = np.random.default_rng(0)
+    contacts = [p[rng.choice(len(p), 12, replace=False)] for _ in range(4)]
+
+    def scene(nodes: np.ndarray, q: np.ndarray | None, name: str) -> Scene:
+        n = nodes / np.linalg.norm(nodes, axis=1, keepdims=True)
+        return Scene(0, nodes, np.zeros(len(nodes)), np.ones(len(nodes), bool), n, nodes, contact_points=q,
+                     reaction_N=None if q is None else U.astype(float), name=name)
+
+    def deformed(c: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            theta = model.deform_params_from_contact(c, torch.from_numpy(U.astype(np.float32))[None], [0])
+            return model.deformed_positions(torch.from_numpy(p)[None], theta)[0][0].numpy()
+
+    with torch.no_grad():
+        codes = torch.cat([model.contact_feature(torch.from_numpy(q)[None]) for q in contacts])
+    data = TrainingData(objects=model.objects, nominal=[scene(p, None, "nominal")],
+                        train=[scene(deformed(codes[i : i + 1]), q, f"bc{i}") for i, q in enumerate(contacts)])
+    y0 = data.train[0].surface_nodes
+    between = deformed((codes.mean(0) + 0.5 * codes.std(0))[None])
+    scenes = [scene(y0, contacts[0], "same"), scene(between, contacts[1], "between"),
+              scene(p + 2 * (y0 - p), contacts[0], "twice"), scene(p + 0.5 * (y0 - p), contacts[0], "half")]
+    same, mid, twice, half = estimated_deflection_error(model, data, scenes, points=100, top=0.1, seed=0)
+    assert same < 0.03, same
+    assert mid < 0.05, mid
+    assert 0.3 < twice < 0.7, twice
+    assert half > 0.5, half
+    cfg = dataclasses.replace(_tiny(1), validation=ValidationConfig(deform_metric="estimate", estimate_points=100,
+                                                                    deflection_top=0.1))
+    val = dataclasses.replace(data, val=scenes[:2])
+    want = estimated_deflection_error(model, data, scenes[:2], points=100, top=0.1, seed=cfg.seed)
+    assert validate(model, "deform", val, cfg, 0) == pytest.approx(float(np.mean(want)), rel=1e-6)
+    bad = dataclasses.replace(data, val=[scene(y0[:-1], contacts[0], "short")])
+    with pytest.raises(ConfigError, match="same nodes in the same order"):
+        validate(model, "deform", bad, cfg, 0)

@@ -94,6 +94,7 @@ DEFORM_METRICS: dict[str, tuple[str, str]] = {
     "surface": ("surface error", "on-surface |SDF|"),
     "correspondence": ("correspondence error", "correspondence error"),
     "deflection": ("deflection error", "relative deflection error"),
+    "estimate": ("estimate error", "estimated deflection error"),
     "cd": ("CD", "CD (normalised²)"),
 }
 """The deformation stage's validation metrics (``ValidationConfig.deform_metric``): (the train command's short
@@ -112,16 +113,27 @@ class ValidationConfig:
     the node's nominal position, over those nodes (normalised units; the deformation field's own error,
     tangential parts included, which |s| cannot see). ``deflection``: that error at the ``deflection_top``
     fraction of the nodes that the scene displaces most (at least 10), relative to their mean true
-    displacement (a tip-deflection error). ``cd``: the nominal stage's CD. Measured on a three-tined fork's
-    session (tip error of the replay, seeds 300 / 1 / 2): ``surface`` 23 / 27 / 20 %, ``deflection`` 25 / 34 / 34 %
-    (its noise ran out the patience after 1800–3300 steps), ``correspondence`` 28 % (seed 300): the default
-    stays. The CD cannot see a deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised
-    units is ~2 mm on a 25 cm tool, more than a user tool's whole error), so on a small dataset it stopped the
-    stage after 160 Adam steps with the deformation a third learnt; the on-surface error falls as long as the
-    fit improves."""
+    displacement (a tip-deflection error), with the code of the scene's own contact set. ``estimate``: the same
+    error with the code the estimator finds from the scene's surface (c solved cold from the best training code,
+    :func:`~virdo_est.training.validation.estimated_deflection_error`, on ``estimate_points`` of the scene's
+    deformed surface nodes with the true reaction): what a replay delivers, where the other metrics feed the true
+    contacts the estimator never has. ``cd``: the nominal stage's CD.
+
+    Measured on a three-tined fork's session (tip error of the replay, seeds 300 / 1 / 2): with the estimator's
+    configured noise scale ``surface`` 23 / 27 / 20 %, ``deflection`` 25 / 34 / 34 % (its noise ran out the
+    patience after 1800–3300 steps), ``correspondence`` 28 % (seed 300); with the adapted one
+    (``SolverConfig.noise_adapt``) ``surface`` 19 / 26 / 25 %, ``estimate`` 19 / 33 / 33 % (seed 300 kept the
+    ``surface`` run's checkpoint; seeds 1 and 2 their first, after 300 steps: the estimate error of a barely
+    bent field is no worse than that of later ones, and patience ran out): the default stays. The CD
+    cannot see a deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on
+    a 25 cm tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160
+    Adam steps with the deformation a third learnt; the on-surface error falls as long as the fit improves.
+    ``train`` reports the final model's ``estimate`` error (:func:`~virdo_est.training.outputs.estimate_check`)."""
 
     deflection_top: float = 0.05
-    """See ``deform_metric`` (``deflection``)."""
+    """See ``deform_metric`` (``deflection``, ``estimate``)."""
+    estimate_points: int = 300
+    """See ``deform_metric`` (``estimate``): surface nodes per scene, the same draw at every validation."""
 
     def metric_name(self, stage: str, *, long: bool = False) -> str:
         """The name of a stage's validation metric: the CD for the nominal stage, else ``deform_metric``'s
@@ -138,6 +150,8 @@ class ValidationConfig:
         if self.deform_metric not in DEFORM_METRICS:
             raise ConfigError(f"validation.deform_metric must be one of {', '.join(map(repr, DEFORM_METRICS))}, "
                               f"got {self.deform_metric!r}")
+        if self.estimate_points < 10:
+            raise ConfigError(f"validation.estimate_points must be >= 10, got {self.estimate_points!r}")
         if not 0 < self.deflection_top <= 1:
             raise ConfigError(f"validation.deflection_top must be in (0, 1], got {self.deflection_top!r}")
 

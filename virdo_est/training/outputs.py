@@ -21,9 +21,10 @@ from virdo_est.errors import ConfigError
 from virdo_est.files import atomic_write, atomic_write_figure
 from virdo_est.meshing import SHAPE_MAX_EDGE_M, SHAPE_MAX_VERTICES
 from virdo_est.model.io import save_model
+from virdo_est.model.virdo import VirdoModel
 from virdo_est.training.checkpoint import _state_from_json, load_checkpoint
 from virdo_est.training.config import STAGES, TrainConfig, ValidationConfig
-from virdo_est.training.data import training_data_from_dataset
+from virdo_est.training.data import TrainingData, training_data_from_dataset
 from virdo_est.training.loop import train
 from virdo_est.training.results import EpochRecord, TrainResult
 
@@ -92,6 +93,26 @@ class TrainOutputs:
 
     result: TrainResult
     paths: dict[str, Path]
+    estimate_check: dict[str, float] | None = None
+    """:func:`estimate_check` of the trained model on the run's validation scenes (None: there were none)."""
+
+
+def estimate_check(model: VirdoModel, data: TrainingData, *, seed: int) -> dict[str, float] | None:
+    """What the estimator will make of the trained model: the deflection error of c solved from each held-out
+    validation scene's surface (:func:`~virdo_est.training.validation.estimated_deflection_error`: 300 of its
+    surface nodes, the true force, cold from the training codes), at the 5 % of its nodes that it displaces most,
+    relative to their displacement — ``{"scenes", "mean", "max"}``; None without held-out scenes, or where their
+    nodes are not the nominal shape's. Measured (``benchmarks/user_tools.py``'s tools): a three-tined fork's seeds
+    300 / 1 / 2 of one dataset 20 / 35 / 20 % here, 19 / 26 / 25 % tip error in replays of its simulated session; a
+    wide blade 15 % here, 19 % in its replay. It tells a bad model from a good one (seed 1), not one good model
+    from another; a check far above a tool's other seeds' is worth retraining with another ``--seed``."""
+    from virdo_est.training.validation import estimated_deflection_error
+
+    if not data.val or any(s.surface_nodes.shape != data.nominal[s.object_index].surface_nodes.shape
+                           for s in data.val):
+        return None
+    errs = estimated_deflection_error(model, data, data.val, points=300, top=0.05, seed=seed)
+    return {"scenes": float(len(errs)), "mean": float(np.mean(errs)), "max": float(np.max(errs))}
 
 
 def train_dataset(
@@ -192,5 +213,8 @@ def train_dataset(
             reactions.setdefault(sc.object_index, []).append(np.asarray(sc.reaction_N, np.float64))
     result.model.record_force_range({i: np.stack(u) for i, u in reactions.items()})
     result.model.record_shape_meshes(SHAPE_MAX_VERTICES, SHAPE_MAX_EDGE_M)  # the estimator's default mesh
+    check = estimate_check(result.model, data, seed=config.seed)
+    if check is not None:
+        summary["estimate_check"] = check
     save_model(result.model, paths["model"], metadata=summary)
-    return TrainOutputs(result=result, paths=paths)
+    return TrainOutputs(result=result, paths=paths, estimate_check=check)

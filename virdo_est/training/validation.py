@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Callable
@@ -88,6 +89,9 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
             fn = functools.partial(_nominal_fn, model, theta_o)
             cds.append(reconstruction_cd(fn, scene.surface_nodes, resolution=vc.resolution,
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
+    elif vc.deform_metric == "estimate":
+        cds = estimated_deflection_error(model, data, data.val or data.train, points=vc.estimate_points,
+                                         top=vc.deflection_top, seed=config.seed)
     else:
         scenes = data.val or data.train
         # the on-surface and correspondence errors are one forward pass per scene: all of them (the CD meshes: a
@@ -124,3 +128,71 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     model.train()
     return float(np.mean(cds)) if cds else math.nan
+
+
+def estimated_deflection_error(
+    model: VirdoModel, data: TrainingData, scenes: list[Scene], *, points: int, top: float, seed: int
+) -> list[float]:
+    """Per scene: the deflection error of the code an estimator finds from the scene's surface, relative to the
+    true deflection, at the ``top`` fraction of the nodes the scene displaces most (at least 10).
+
+    As :class:`~virdo_est.estimator.Estimator` solves a frame cold — its prior on c (the training scenes' codes'
+    mean and std, floored as ``SolverConfig.prior_floor``), its robust LM (``SolverConfig.lm``) to a tight
+    tolerance, started from the best of the training codes (:func:`~virdo_est.infer.best_start`) — on
+    ``points`` of the scene's deformed surface nodes (normalised; the same draw for a scene at every call) with
+    its true reaction; the estimate of a node is where the inverse deformation puts its nominal position
+    (:meth:`VirdoModel.deformed_positions`). The scene's surface nodes must be its nominal shape's, in order.
+    """
+    from virdo_est.estimator import SolverConfig
+    from virdo_est.infer import LatentPrior, LevenbergMarquardtSolver, VirdoLatentProblem, best_start
+
+    solver_cfg = SolverConfig()
+    lm = dataclasses.replace(solver_cfg.lm, max_iterations=40, step_tolerance=0.1, cost_tolerance=0.05)
+    solver = LevenbergMarquardtSolver(lm)
+    contacts: dict[int, list[np.ndarray]] = {}
+    for sc in data.train:
+        if sc.contact_points is not None:
+            contacts.setdefault(sc.object_index, []).append(sc.contact_points)
+    out = []
+    with torch.no_grad():
+        table = {i: np.stack([model.contact_feature(torch.from_numpy(np.asarray(q, np.float32))[None])[0]
+                              .double().numpy() for q in sets]) for i, sets in contacts.items()}
+        for j, scene in enumerate(scenes):
+            obj = scene.object_index
+            nominal = np.asarray(data.nominal[obj].surface_nodes, np.float64)
+            nodes = np.asarray(scene.surface_nodes, np.float64)
+            if nodes.shape != nominal.shape:
+                raise ConfigError(f"validation: {scene.name or 'a scene'} has {len(nodes)} surface nodes, its "
+                                  f"nominal shape {len(nominal)}: the estimate metric needs the same nodes in the "
+                                  "same order")
+            c_train = table.get(obj, np.zeros((0, model.config.contact_dim)))
+            if len(c_train):
+                mean = c_train.mean(axis=0)
+                std = np.maximum(solver_cfg.prior_inflate * c_train.std(axis=0), solver_cfg.prior_floor)
+            else:
+                mean, std = np.zeros(model.config.contact_dim), np.full(model.config.contact_dim, 2.0)
+            prior = LatentPrior.isotropic(mean, std)
+            rng = np.random.default_rng([seed, 13, j])
+            pick = rng.choice(len(nodes), size=min(points, len(nodes)), replace=False)
+            u = np.asarray(scene.reaction_N, np.float64)
+            theta_o = model.object_params([obj])
+            prob = VirdoLatentProblem(model, obj_idx=obj, theta_o=theta_o, points=nodes[pick].astype(np.float32),
+                                      force_N=u, prior=prior)
+            res = solver.solve(prob, init=best_start(prob, prior, c_train, lm))
+            if res.ok and solver_cfg.noise_adapt is not None:  # the noise scale the estimator adapts to: again
+                top_sigma = lm.noise_sigma
+                sigma = min(top_sigma, max(solver_cfg.noise_floor_rel * top_sigma,
+                                           solver_cfg.noise_adapt * res.noise_sigma))
+                res = LevenbergMarquardtSolver(dataclasses.replace(lm, noise_sigma=sigma)).solve(prob, init=res.c)
+            true = np.linalg.norm(nodes - nominal, axis=1)
+            n_top = max(10, int(np.ceil(top * len(true))))
+            idx = np.argsort(true)[-n_top:]
+            if not res.ok:
+                out.append(1.0)  # no estimate: the nominal shape (its error is the whole deflection)
+                continue
+            c = torch.from_numpy(np.asarray(res.c, np.float32))[None]
+            theta_d = model.deform_params_from_contact(c, torch.from_numpy(u.astype(np.float32))[None], [obj])
+            y, _ = model.deformed_positions(torch.from_numpy(nominal[idx].astype(np.float32))[None], theta_d)
+            err = np.linalg.norm(y[0].double().numpy() - nodes[idx], axis=1)
+            out.append(float(err.mean() / max(float(true[idx].mean()), 1e-12)))
+    return out
