@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-iter", type=int, default=None, help="LM max_iterations (default: LMConfig's)")
     ap.add_argument("--warm-max-iter", type=int, default=-1,
                     help="LM iterations of warm-started solves (default: SolverConfig's; 0: no separate cap)")
+    ap.add_argument("--noise-adapt", default=None,
+                    help="SolverConfig.noise_adapt: a factor, or 'none' for the configured σ throughout")
     ap.add_argument("--skip-adam", action="store_true", help="leave out the (slow) baseline (a)")
     ap.add_argument("--skip-oracle", action="store_true",
                     help="leave out the oracle (o): c fitted to the whole noise-free true surface of each frame")
@@ -114,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         solver = SolverConfig(lm=lm)
         if args.reanchor_every is not None:
             solver = replace(solver, reanchor_every=args.reanchor_every or None)
+        if args.noise_adapt is not None:
+            solver = replace(solver, noise_adapt=None if args.noise_adapt == "none" else float(args.noise_adapt))
         if args.prior_inflate is not None:
             solver = replace(solver, prior_inflate=args.prior_inflate)
         if args.warm_max_iter >= 0:

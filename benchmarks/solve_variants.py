@@ -10,7 +10,10 @@ it), the LM iterations per frame and the estimation time (one torch thread):
 - ``tol 1.0/0.5``, ``tol 0.1/0.05``: tighter LM step / cost tolerances (``LMConfig``; defaults 4 / 2);
 - ``true force``: the sidecar's fixture reaction instead of the F/T-derived force;
 - ``whole surface``: 300 noise-free points of the frame's whole true surface instead of the crop;
-- ``both``: the true force and the whole surface.
+- ``both``: the true force and the whole surface;
+- ``cold`` (every frame solved cold), ``no filter``, and both with the tight tolerance;
+- ``noise_adapt 2`` (floor 0.02, 0.1, 0.25): the points weighed by the stream's fitted residual scale
+  (``SolverConfig.noise_adapt``, ``noise_floor_rel``).
 
     python benchmarks/solve_variants.py --model OUT/fork/model.safetensors --log OUT/fork/session.bag
 """
@@ -88,6 +91,9 @@ def main() -> None:
         cfg = replace(cfg, solver=replace(cfg.solver, warm_start="cold"))
         return replace(cfg, filter=replace(cfg.filter, enabled=False)) if no_filter else cfg
 
+    def adapt(floor: float) -> EstimatorConfig:
+        return replace(base, solver=replace(base.solver, noise_adapt=2.0, noise_floor_rel=floor))
+
     acc = rep.accuracy or {}
     print(f"{args.log}: {len(frames)} frames; the replay's tip error "
           f"{100 * float(acc.get('tip_deflection_err_frac', float('nan'))):.1f} %")
@@ -97,7 +103,9 @@ def main() -> None:
                            ("both", base, {"true_force": True, "whole": True}),
                            ("cold", cold(base), {}), ("cold, no filter", cold(base, no_filter=True), {}),
                            ("cold, no filter, tol 0.1/0.05", cold(tol(0.1, 0.05), no_filter=True), {}),
-                           ("no filter", replace(base, filter=replace(base.filter, enabled=False)), {})]:
+                           ("no filter", replace(base, filter=replace(base.filter, enabled=False)), {}),
+                           ("noise_adapt 2", adapt(0.02), {}), ("noise_adapt 2, floor 0.1", adapt(0.1), {}),
+                           ("noise_adapt 2, floor 0.25", adapt(0.25), {})]:
         print(f"  {label:<30} {run(cfg, **kw)}")
 
 

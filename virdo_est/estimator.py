@@ -201,20 +201,27 @@ class SolverConfig:
     """… and whenever a warm solve's residual exceeds this × the running mean of the recent residuals.
     None: never on the residual."""
 
-    noise_adapt: float | None = 2.0
-    """Adapt the noise scale σ to the stream: each LM / Gauss–Newton solve uses ``noise_adapt`` × the median of
-    the residual scales fitted by the last ``noise_window`` accepted solves (``SolveResult.noise_sigma``, the
-    robust σ̂ of ``LMConfig.covariance_scale="estimate"``), at most the configured σ (``lm.noise_sigma`` or
-    ``noise_m``: the first frame's) and at least ``noise_floor_rel`` × it. None: the configured σ throughout.
-    σ weighs the points against the prior on c: a σ many times the residuals the model actually leaves lets the
-    prior pull every estimate toward the training codes' mean (a smaller deflection). Measured on the user-tool
-    sessions of ``benchmarks/user_tools.py`` (their final models, fixed σ): the fitted σ̂ was 0.04 / 0.10 /
-    0.08 mm (fork, blade, spatula) against the configured 0.6–0.8 mm; on the built-in tools' held-out
-    sequences with the shipped model (``benchmarks/estimator_guards.py --objects spatula,slotted_turner,pole
-    --frames 60 --variants adaptnone,adapt1,guarded,adapt4``) the tip errors were 1.41 / 1.51 / 1.53 mm with the
-    configured σ, 1.25 / 1.37 / 1.53 at 1×, 1.24 / 1.37 / 1.53 at 2× and 1.35 / 1.62 / 1.53 at 4× the fitted
-    scale (CD ×10³ within 0.005 of each other), for 1.5–3× the solver's work; with 30 % outliers (``--outliers
-    0.3``) the same as the configured σ (the robust scale fit sees through them)."""
+    noise_adapt: float | None = None
+    """Weigh the points by the stream's own residual scale (off by default: measured, not adopted): each LM /
+    Gauss–Newton solve weighs them as noise σ = ``noise_adapt`` × the median of the residual scales fitted by the
+    last ``noise_window`` accepted solves (``SolveResult.noise_sigma``, the robust σ̂ of
+    ``LMConfig.covariance_scale="estimate"``), at most the configured σ (``lm.noise_sigma`` or ``noise_m``: the
+    first frame's) and at least ``noise_floor_rel`` × it (``LMConfig.data_weight`` = (configured / σ)²); the
+    robust loss's threshold stays at the configured σ. None: the configured σ throughout.
+
+    σ sets how much the points weigh against the prior on c. On the user-tool sessions of ``benchmarks/user_tools.py``
+    the fitted σ̂ is 0.02–0.2 mm against the configured 0.6–0.8 mm, yet weighing the points by it is no better overall
+    (``python benchmarks/solve_variants.py --model M --log SESSION``, rows ``noise_adapt 2``; tip errors with the
+    configured σ, then floors 0.02 / 0.1 / 0.25): fork seeds 300, 1, 2 23 → 19 / 19 / 19 %, 27 → 28 / 27 / 24 %, 20 → 24
+    / 24 / 24 %, a ``--blends 4`` model 25 → – / 22 / 24 %; blade seeds 300, 1 18.0 → 18.9 % and 10.5 → 11.0 % at every
+    floor; spatula seeds 300, 1, 2 4.3 → 4.4 %, 4.5 → 8.6 / 8.2 / 5.7 %, 2.4 → 6.5 / 5.1 / 3.8 %; for 2–6× the LM
+    iterations (at a weight of 200 the solve ran into its iteration cap). The residuals at the solution are not
+    independent noise: the model's own misfit is spatially correlated, so 1/σ̂² per point overstates what the points
+    know.
+    Shrinking the robust threshold with σ instead (σ itself adapted) read alike on the sessions, but on
+    noise-free points it ignored every point the model does not fit to the floor: on the built-in tools' oracle
+    (``benchmarks/estimator.py --model default --dataset D --frames 45 --noise-adapt 2``: cold, the whole
+    noise-free surface) CD ×10³ 0.172 → 0.294, tip 1.16 → 3.00 mm."""
     noise_window: int = 15
     """See ``noise_adapt``."""
     noise_floor_rel: float = 0.02
@@ -593,11 +600,14 @@ class Estimator:
         self.reset()
 
     def _set_noise(self, sigma: float) -> None:
-        """Use the noise scale σ (normalised units) in the solves from now on."""
-        self.lm_config = replace(self.lm_config, noise_sigma=sigma)
+        """Weigh the points as noise σ (normalised units) in the solves from now on: ``LMConfig.data_weight``
+        (configured σ / σ)², the robust loss's threshold unchanged."""
+        self._sigma_now = sigma
+        weight = (self._lm_base.noise_sigma / sigma) ** 2
+        self.lm_config = replace(self.lm_config, data_weight=weight)
         for solver in {id(x): x for x in (self._solver, self._warm_solver)}.values():
             if isinstance(solver, LevenbergMarquardtSolver):  # Gauss–Newton too (a subclass)
-                solver.config = replace(solver.config, noise_sigma=sigma)
+                solver.config = replace(solver.config, data_weight=weight)
 
     def _build_solvers(self, lm: LMConfig) -> None:
         s = self.config.solver
@@ -614,8 +624,9 @@ class Estimator:
 
     @property
     def noise_sigma(self) -> float:
-        """The noise scale σ the next solve uses (normalised SDF units; ``SolverConfig.noise_adapt``)."""
-        return self.lm_config.noise_sigma
+        """The noise scale σ the next solve weighs the points with (normalised SDF units;
+        ``SolverConfig.noise_adapt``)."""
+        return self._sigma_now
 
     def _adapt_noise(self, res: SolveResult) -> None:
         """After an accepted solve: σ from the recent solves' fitted residual scales (``noise_adapt``)."""
@@ -626,7 +637,7 @@ class Estimator:
         del self._noise_fits[: -s.noise_window]
         top = self._lm_base.noise_sigma
         sigma = min(top, max(s.noise_floor_rel * top, s.noise_adapt * float(np.median(self._noise_fits))))
-        if sigma != self.lm_config.noise_sigma:
+        if sigma != self._sigma_now:
             self._set_noise(sigma)
 
     def reset(self) -> None:
@@ -802,9 +813,8 @@ class Estimator:
             v0, r, J = lin  # first order from the solve's last linearisation (its final step is small)
             n = prob.num_data
             rr = r[:n] + J[:n] @ (np.asarray(res.c, np.float64) - v0)
-            # against the configured σ (the sensor's noise), not the adapted one: a fit tighter than the sensor's
-            # noise on most points must not make the rest count as misfits
-            inliers = float(np.mean(np.abs(rr) <= self._lm_base.robust_scale * self._lm_base.noise_sigma))
+            # the robust loss's threshold: the configured σ (the sensor's noise), whatever weight the points have
+            inliers = float(np.mean(np.abs(rr) <= self.lm_config.robust_scale * self.lm_config.noise_sigma))
         if g.envelope_sigma is not None and dist > g.envelope_sigma:
             bound = " (on the trust-region bound)" if "bound" in res.message else ""
             return (EstimateStatus.OUT_OF_ENVELOPE,

@@ -280,6 +280,9 @@ class LMConfig:
     with a fitted noise level); ``fixed``: trust ``noise_sigma``."""
     min_data: int = 8
     """Fewer finite data residuals than this → NO_DATA."""
+    data_weight: float = 1.0
+    """Multiplies the points' robust cost against the prior: their information is that of noise
+    ``noise_sigma / √data_weight``, while their outlier threshold stays ``robust_scale × noise_sigma``."""
     trust_radius: float | None = None
     """Keep every iterate inside the prior's ellipsoid (v − μ)ᵀ Λ (v − μ) ≤ R² (R in prior standard deviations;
     a trial point outside is pulled back radially onto it); a solve whose step only pushes against that bound
@@ -337,7 +340,7 @@ class LevenbergMarquardtSolver:
     ) -> tuple[float, np.ndarray]:
         cfg = self.config
         w, rho = robust_weights(r / cfg.noise_sigma, cfg.robust, cfg.robust_scale)
-        cost = float(rho.sum()) + (prior.cost(c) if prior is not None else 0.0)
+        cost = cfg.data_weight * float(rho.sum()) + (prior.cost(c) if prior is not None else 0.0)
         return cost, w
 
     def _bounded(self, c: np.ndarray, prior: LatentPrior | None) -> tuple[np.ndarray, bool]:
@@ -373,7 +376,7 @@ class LevenbergMarquardtSolver:
             return _failed(d, SolveStatus.NON_FINITE, "non-finite residuals or Jacobian at the start", t0)
         cost, w = self._cost(r, c, prior)
         lam = cfg.initial_damping
-        s2 = cfg.noise_sigma**2
+        s2 = cfg.noise_sigma**2 / cfg.data_weight
         status = SolveStatus.MAX_ITERATIONS
         message = ""
         while True:
@@ -434,7 +437,7 @@ class LevenbergMarquardtSolver:
                 status = SolveStatus.CONVERGED  # stalled close to the optimum (the model has kinks)
                 break
         n = problem.num_data
-        cov = _laplace_covariance(J, w, cfg.noise_sigma, prior=prior)
+        cov = _laplace_covariance(J, w, cfg.noise_sigma / math.sqrt(cfg.data_weight), prior=prior)
         sigma_used = cfg.noise_sigma
         if cfg.covariance_scale == "estimate":
             active = (np.abs(r) > 0) | np.any(J != 0, axis=1)
@@ -468,7 +471,7 @@ def best_start(problem: LatentProblem, prior: LatentPrior, codes: np.ndarray, co
     cands[1:, : codes.shape[1]] = codes
     _, rho = robust_weights(problem.evaluate_many(cands) / config.noise_sigma, config.robust, config.robust_scale)
     d = cands - prior.mean
-    costs = rho.sum(axis=1) + 0.5 * np.einsum("bi,ij,bj->b", d, prior.precision, d)  # + prior.cost of each
+    costs = config.data_weight * rho.sum(axis=1) + 0.5 * np.einsum("bi,ij,bj->b", d, prior.precision, d)
     return cands[int(np.argmin(costs))].copy()
 
 

@@ -44,7 +44,13 @@ from virdo_est.training.data import (
 from virdo_est.training.health import contact_feature_health
 from virdo_est.training.loop import train
 from virdo_est.training.losses import deform_loss, nominal_loss
-from virdo_est.training.outputs import TrainOutputs, output_paths, train_dataset, write_loss_curves
+from virdo_est.training.outputs import (
+    TrainOutputs,
+    output_paths,
+    train_best_seed,
+    train_dataset,
+    write_loss_curves,
+)
 from virdo_est.training.results import EpochRecord, TrainResult
 from virdo_est.training.validation import MAX_NEAR_FRACTION, reconstruction_cd, validate
 
@@ -73,6 +79,7 @@ __all__ = [
     "reconstruction_cd",
     "save_checkpoint",
     "train",
+    "train_best_seed",
     "train_dataset",
     "training_data_from_dataset",
     "unloaded_scenes",

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -32,20 +33,27 @@ import click
 @click.option("--unloaded", type=int, default=None,
               help="Unloaded scenes (u = 0, nominal shape) added per object to stage 2 (default 0).")
 @click.option("--seed", type=int, default=None, help="Training seed (default: the profile's, 300).")
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Train this many seeds (--seed, --seed + 1, …) and keep the model whose estimator check on the "
+                   "validation blends is lowest (a user tool's dataset; N times the training time).")
 @click.option("--resume", is_flag=True, help="Continue from MODEL.ckpt.safetensors.")
 @click.option("--quick", is_flag=True, help="A ~1-minute schedule (smoke runs, CI).")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: int | None, minutes: float | None,
             head: str,
-            unloaded: int | None, seed: int | None, resume: bool, quick: bool, as_json: bool,
+            unloaded: int | None, seed: int | None, seeds: int, resume: bool, quick: bool, as_json: bool,
             no_progress: bool) -> None:
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
-    from virdo_est.train import train_dataset
+    from virdo_est.train import train_best_seed, train_dataset
 
-    outputs = train_dataset(dataset, out, profile=profile, epochs=epochs, resume=resume, quick=quick,
-                            progress=not (no_progress or as_json), minutes=minutes, head=head, unloaded=unloaded,
-                            seed=seed, steps=steps)
+    kwargs: dict[str, Any] = {"profile": profile, "epochs": epochs, "resume": resume, "quick": quick,
+              "progress": not (no_progress or as_json), "minutes": minutes, "head": head, "unloaded": unloaded,
+              "steps": steps}
+    if seeds > 1:
+        outputs = train_best_seed(dataset, out, seeds=seeds, seed=seed, **kwargs)
+    else:
+        outputs = train_dataset(dataset, out, seed=seed, **kwargs)
     res = outputs.result
     summary = {
         "model": str(outputs.paths["model"]),
@@ -58,6 +66,8 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
         "deform_head": res.config.model.deform_head,
         "warnings": list(res.warnings),
         "estimate_check": outputs.estimate_check,
+        "seed": res.config.seed,
+        "seed_checks": outputs.seed_checks,
     }
     if as_json:
         click.echo(json.dumps(summary, indent=2))
@@ -69,6 +79,9 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
         metric = res.config.validation.metric_name(stage)
         click.echo(f"  stage {stage}: {n} epochs in {res.seconds.get(stage, 0.0):.0f} s, best validation {metric} "
                    f"{best_text}{' (early stop)' if res.stopped_early.get(stage) else ''}")
+    if outputs.seed_checks:
+        click.echo("  seeds: " + ", ".join(f"{s} {100 * v:.0f} %" for s, v in outputs.seed_checks.items())
+                   + f" (estimator check): kept seed {res.config.seed}")
     check = outputs.estimate_check
     if check is not None:
         click.echo(f"  estimator check: c solved from the surface of the {int(check['scenes'])} validation scenes "

@@ -90,3 +90,40 @@ def test_mesh_spec_dataset_train_replay(tmp_path: Path) -> None:
         surface = [c for c in reader.connections if c.topic == "/virdo_est/surface"]
         assert surface
         assert sum(1 for _ in reader.messages(connections=surface)) == 20
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_train_seeds_keeps_the_seed_with_the_lowest_estimator_check(tmp_path: Path) -> None:
+    """``train --seeds 2``: two seeds trained (300, 301), the one whose estimator check on the validation blends
+    is lower kept under ``--out`` with its side files, the other's files gone; with ``--resume``, or on a dataset
+    without validation blends, a one-line error."""
+    runner = CliRunner()
+    stl, spec = _write_tool(tmp_path)
+    data = tmp_path / "data"
+    r = runner.invoke(main, ["dataset", "make", str(data), "--mesh", str(stl), "--spec", str(spec), "--quick"])
+    assert r.exit_code == 0, r.output
+    model = tmp_path / "m.safetensors"
+    r = runner.invoke(main, ["train", str(data), "--out", str(model), "--quick", "--epochs", "3", "--seeds", "2",
+                             "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.output[r.output.index("{"):])
+    checks = {int(k): v for k, v in summary["seed_checks"].items()}
+    assert sorted(checks) == [300, 301]
+    kept = min(checks, key=checks.get)  # type: ignore[arg-type]
+    assert summary["seed"] == kept
+    assert summary["estimate_check"]["mean"] == pytest.approx(checks[kept])
+    assert model.is_file()
+    assert (tmp_path / "m.losses.csv").is_file() and (tmp_path / "m.config.json").is_file()
+    assert json.loads((tmp_path / "m.config.json").read_text())["seed"] == kept
+    assert not list(tmp_path.glob("m.seed*"))
+    r = runner.invoke(main, ["train", str(data), "--out", str(model), "--quick", "--seeds", "2", "--resume"])
+    assert r.exit_code != 0
+    assert "--resume cannot be combined with --seeds" in r.output
+    r = runner.invoke(main, ["dataset", "make", str(tmp_path / "plain"), "--mesh", str(stl), "--spec", str(spec),
+                             "--quick", "--blends", "0"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(main, ["train", str(tmp_path / "plain"), "--out", str(model), "--quick", "--epochs", "2",
+                             "--seeds", "2"])
+    assert r.exit_code != 0
+    assert "needs held-out validation scenes" in r.output
+    assert "Traceback" not in r.output

@@ -6,6 +6,8 @@ noise ε ~ N(0, σ²) have residual exactly ε at the true c, so the Laplace cov
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -21,6 +23,7 @@ from virdo_est.infer import (
     LevenbergMarquardtSolver,
     LMConfig,
     SolveStatus,
+    robust_weights,
 )
 
 K = 4
@@ -175,3 +178,33 @@ def test_bad_solver_config() -> None:
         AdamConfig(lr=-1.0)
     with pytest.raises(ConfigError, match="prior sigma"):
         LatentPrior.isotropic(np.zeros(K), 0.0)
+
+
+def test_data_weight_is_a_smaller_noise_for_the_information_not_for_the_outlier_threshold() -> None:
+    """``LMConfig.data_weight`` λ: without a robust loss the solve equals one at σ/√λ (the same problem: cost, step
+    and covariance scale alike; 1e-8 covers float64 round-off over a few iterations), and the weight pulls the
+    estimate off the prior towards the points; the robust loss's threshold stays at σ."""
+    rng = np.random.default_rng(7)
+    c_true = rng.normal(0, 0.3, K)
+    prior = LatentPrior.isotropic(np.zeros(K), 0.05)  # a prior that matters against the points
+    pts = sphere_view(c_true, 200, 0.002, rng)
+    prob = SphereProblem(pts, prior=prior)
+    base = LMConfig(noise_sigma=0.01, robust="none", max_iterations=40, step_tolerance=1e-6, cost_tolerance=1e-9,
+                    covariance_scale="fixed")
+    weighted = LevenbergMarquardtSolver(replace(base, data_weight=25.0)).solve(prob, init=np.zeros(K))
+    small = LevenbergMarquardtSolver(replace(base, noise_sigma=0.002)).solve(prob, init=np.zeros(K))
+    assert np.allclose(weighted.c, small.c, atol=1e-8)
+    assert np.allclose(weighted.covariance, small.covariance, rtol=1e-6, atol=1e-12)
+    assert weighted.cost == pytest.approx(small.cost, rel=1e-8)
+    # the weight pulls the estimate off the prior towards the points' code
+    plain = LevenbergMarquardtSolver(base).solve(prob, init=np.zeros(K))
+    assert np.linalg.norm(weighted.c - c_true) < 0.5 * np.linalg.norm(plain.c - c_true)
+    # Cauchy: the solver's IRLS weights and cost take r/σ whatever the weight (λ × the cost at σ): a point
+    # 0.006 off (3σ/√λ, an outlier at 0.002) keeps the weight of 0.6σ at σ = 0.01
+    cauchy = replace(base, robust="cauchy", data_weight=25.0)
+    r = np.array([0.0, 0.006, 0.03])
+    cost, w = LevenbergMarquardtSolver(cauchy)._cost(r, np.zeros(K), None)
+    want_w, rho = robust_weights(r / 0.01, "cauchy", cauchy.robust_scale)
+    assert np.allclose(w, want_w)
+    assert cost == pytest.approx(25.0 * rho.sum())
+    assert w[1] > 0.9 > 0.5 > robust_weights(np.array([0.006 / 0.002]), "cauchy", cauchy.robust_scale)[0][0]

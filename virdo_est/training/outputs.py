@@ -14,6 +14,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -95,6 +96,8 @@ class TrainOutputs:
     paths: dict[str, Path]
     estimate_check: dict[str, float] | None = None
     """:func:`estimate_check` of the trained model on the run's validation scenes (None: there were none)."""
+    seed_checks: dict[int, float] | None = None
+    """With :func:`train_best_seed`: each seed's :func:`estimate_check` mean (the model kept is the lowest's)."""
 
 
 def estimate_check(model: VirdoModel, data: TrainingData, *, seed: int) -> dict[str, float] | None:
@@ -218,3 +221,45 @@ def train_dataset(
         summary["estimate_check"] = check
     save_model(result.model, paths["model"], metadata=summary)
     return TrainOutputs(result=result, paths=paths, estimate_check=check)
+
+
+def train_best_seed(dataset: str | os.PathLike[str], out: str | os.PathLike[str], *, seeds: int,
+                    seed: int | None = None, **kwargs: Any) -> TrainOutputs:
+    """Train ``seeds`` models of ``dataset`` (the training seeds ``seed``, ``seed`` + 1, …; ``seed`` None: the
+    config's) as :func:`train_dataset` does, and keep the one whose :func:`estimate_check` is lowest: its model
+    and side files are moved to ``out``'s paths (each by one rename), the others' deleted. The dataset must have
+    held-out validation scenes (a user tool's validation blends): without them there is nothing to choose by.
+    Measured (``benchmarks/user_tools.py``'s sessions, one model per seed): the check ranked the seeds of a fork
+    (22 / 36 / 19 %; replay tip errors 23 / 27 / 20 %) and of a blade (17 / 10 / 8 %; 18.0 / 10.5 / 6.3 %) in the
+    order of their replays' tip errors."""
+    if seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    if kwargs.get("resume"):
+        raise ConfigError("--resume cannot be combined with --seeds (resume the chosen seed's run with --seed)")
+    config = kwargs.get("config")
+    first = int(seed) if seed is not None else (config.seed if config is not None else
+                                                TrainConfig.for_profile(kwargs.get("profile", "cpu")).seed)
+    final = output_paths(out)
+    if not str(final["model"]).endswith(".safetensors"):
+        raise ConfigError(f"--out must end in .safetensors, got {final['model']}")
+    stem = final["model"].name.removesuffix(".safetensors")
+    runs: dict[int, TrainOutputs] = {}
+    try:
+        for k in range(seeds):
+            s = first + k
+            runs[s] = train_dataset(dataset, final["model"].with_name(f"{stem}.seed{s}.safetensors"), seed=s,
+                                    **kwargs)
+            if runs[s].estimate_check is None:
+                raise ConfigError(f"{dataset}: --seeds needs held-out validation scenes to choose by (a user "
+                                  "tool's validation blends, dataset make --blends >= 1); this dataset has none")
+        best = min(runs, key=lambda s: runs[s].estimate_check["mean"])  # type: ignore[index]
+        for key, path in runs[best].paths.items():
+            if path.exists():
+                os.replace(path, final[key])
+    finally:
+        for s, run in runs.items():
+            for path in run.paths.values():
+                if path.name.startswith(f"{stem}.seed{s}.") and path.exists():
+                    path.unlink()
+    checks = {s: float(run.estimate_check["mean"]) for s, run in runs.items()}  # type: ignore[index]
+    return dataclasses.replace(runs[best], paths=final, seed_checks=checks)

@@ -138,7 +138,8 @@ def estimated_deflection_error(
 
     As :class:`~virdo_est.estimator.Estimator` solves a frame cold — its prior on c (the training scenes' codes'
     mean and std, floored as ``SolverConfig.prior_floor``), its robust LM (``SolverConfig.lm``) to a tight
-    tolerance, started from the best of the training codes (:func:`~virdo_est.infer.best_start`) — on
+    tolerance, started from the best of the training codes (:func:`~virdo_est.infer.best_start`), then again
+    with the points weighed by the fitted residual scale (``SolverConfig.noise_adapt``) — on
     ``points`` of the scene's deformed surface nodes (normalised; the same draw for a scene at every call) with
     its true reaction; the estimate of a node is where the inverse deformation puts its nominal position
     (:meth:`VirdoModel.deformed_positions`). The scene's surface nodes must be its nominal shape's, in order.
@@ -179,11 +180,12 @@ def estimated_deflection_error(
             prob = VirdoLatentProblem(model, obj_idx=obj, theta_o=theta_o, points=nodes[pick].astype(np.float32),
                                       force_N=u, prior=prior)
             res = solver.solve(prob, init=best_start(prob, prior, c_train, lm))
-            if res.ok and solver_cfg.noise_adapt is not None:  # the noise scale the estimator adapts to: again
+            if res.ok and solver_cfg.noise_adapt is not None:  # again, the points weighed as the estimator does
                 top_sigma = lm.noise_sigma
                 sigma = min(top_sigma, max(solver_cfg.noise_floor_rel * top_sigma,
                                            solver_cfg.noise_adapt * res.noise_sigma))
-                res = LevenbergMarquardtSolver(dataclasses.replace(lm, noise_sigma=sigma)).solve(prob, init=res.c)
+                weighed = dataclasses.replace(lm, data_weight=(top_sigma / sigma) ** 2)
+                res = LevenbergMarquardtSolver(weighed).solve(prob, init=res.c)
             true = np.linalg.norm(nodes - nominal, axis=1)
             n_top = max(10, int(np.ceil(top * len(true))))
             idx = np.argsort(true)[-n_top:]
