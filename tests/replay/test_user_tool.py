@@ -113,7 +113,8 @@ def test_train_seeds_keeps_the_seed_with_the_lowest_estimator_check(tmp_path: Pa
     assert summary["seed"] == kept
     assert summary["estimate_check"]["mean"] == pytest.approx(checks[kept])
     assert model.is_file()
-    assert (tmp_path / "m.losses.csv").is_file() and (tmp_path / "m.config.json").is_file()
+    assert (tmp_path / "m.losses.csv").is_file()
+    assert (tmp_path / "m.config.json").is_file()
     assert json.loads((tmp_path / "m.config.json").read_text())["seed"] == kept
     assert not list(tmp_path.glob("m.seed*"))
     r = runner.invoke(main, ["train", str(data), "--out", str(model), "--quick", "--seeds", "2", "--resume"])
