@@ -217,11 +217,11 @@ class SolverConfig:
     floor; spatula seeds 300, 1, 2 4.3 → 4.4 %, 4.5 → 8.6 / 8.2 / 5.7 %, 2.4 → 6.5 / 5.1 / 3.8 %; for 2–6× the LM
     iterations (at a weight of 200 the solve ran into its iteration cap). The residuals at the solution are not
     independent noise: the model's own misfit is spatially correlated, so 1/σ̂² per point overstates what the points
-    know.
-    Shrinking the robust threshold with σ instead (σ itself adapted) read alike on the sessions, but on
-    noise-free points it ignored every point the model does not fit to the floor: on the built-in tools' oracle
-    (``benchmarks/estimator.py --model default --dataset D --frames 45 --noise-adapt 2``: cold, the whole
-    noise-free surface) CD ×10³ 0.172 → 0.294, tip 1.16 → 3.00 mm."""
+    know. On the built-in tools (``benchmarks/estimator.py --model default --dataset D --frames 45 --noise-adapt 2``)
+    the pipeline (d) read CD ×10³ 0.189 → 0.197, tip 1.48 → 1.42 mm, the oracle 0.172 → 0.172, 1.16 → 1.23 mm. The
+    first form of this (commit 2a7f641) shrank the robust threshold with σ as well: alike on the sessions, but on
+    noise-free points it ignored every point the model does not fit to the floor (the oracle's CD 0.294, tip 3.00
+    mm)."""
     noise_window: int = 15
     """See ``noise_adapt``."""
     noise_floor_rel: float = 0.02
@@ -585,7 +585,7 @@ class Estimator:
             lm = replace(lm, trust_radius=g.trust_radius)
         self.lm_config = lm
         """The LM settings the solves use (``SolverConfig.lm`` with ``noise_m`` and the guard's trust radius);
-        with ``SolverConfig.noise_adapt`` its ``noise_sigma`` follows the stream (:attr:`noise_sigma`)."""
+        with ``SolverConfig.noise_adapt`` its ``data_weight`` follows the stream (:attr:`noise_sigma`)."""
         self._lm_base = lm
         self._envelope: tuple[np.ndarray, np.ndarray] | None = None
         if code_mean is not None and code_std is not None:

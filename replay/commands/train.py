@@ -47,9 +47,11 @@ def command(dataset: Path, out: Path, profile: str, epochs: int | None, steps: i
     """Train a VIRDO model on DATASET (stage 1 nominal shapes, stage 2 deformations)."""
     from virdo_est.train import train_best_seed, train_dataset
 
-    kwargs: dict[str, Any] = {"profile": profile, "epochs": epochs, "resume": resume, "quick": quick,
-              "progress": not (no_progress or as_json), "minutes": minutes, "head": head, "unloaded": unloaded,
-              "steps": steps}
+    kwargs: dict[str, Any] = {
+        "profile": profile, "epochs": epochs, "resume": resume, "quick": quick,
+        "progress": not (no_progress or as_json), "minutes": minutes, "head": head, "unloaded": unloaded,
+        "steps": steps,
+    }
     if seeds > 1:
         outputs = train_best_seed(dataset, out, seeds=seeds, seed=seed, **kwargs)
     else:

@@ -119,12 +119,11 @@ class ValidationConfig:
     deformed surface nodes with the true reaction): what a replay delivers, where the other metrics feed the true
     contacts the estimator never has. ``cd``: the nominal stage's CD.
 
-    Measured on a three-tined fork's session (tip error of the replay, seeds 300 / 1 / 2): with the estimator's
-    configured noise scale ``surface`` 23 / 27 / 20 %, ``deflection`` 25 / 34 / 34 % (its noise ran out the
-    patience after 1800–3300 steps), ``correspondence`` 28 % (seed 300); with the adapted one
-    (``SolverConfig.noise_adapt``) ``surface`` 19 / 26 / 25 %, ``estimate`` 19 / 33 / 33 % (seed 300 kept the
-    ``surface`` run's checkpoint; seeds 1 and 2 their first, after 300 steps: the estimate error of a barely
-    bent field is no worse than that of later ones, and patience ran out): the default stays. The CD
+    Measured on a three-tined fork's session (tip error of the replay, seeds 300 / 1 / 2): ``surface`` 23 / 27 /
+    20 %, ``deflection`` 25 / 34 / 34 % (its noise ran out the patience after 1800–3300 steps),
+    ``correspondence`` 28 % (seed 300), ``estimate`` 23 / 34 / 34 % (seed 300 kept the ``surface`` run's
+    checkpoint; seeds 1 and 2 their first, after 300 steps: the estimate error of a barely bent field is no
+    worse than that of later ones, and patience ran out): the default stays. The CD
     cannot see a deformation: its floor is the marching-cubes grid (a cell of 2/128 normalised units is ~2 mm on
     a 25 cm tool, more than a user tool's whole error), so on a small dataset it stopped the stage after 160
     Adam steps with the deformation a third learnt; the on-surface error falls as long as the fit improves.

@@ -105,10 +105,11 @@ def estimate_check(model: VirdoModel, data: TrainingData, *, seed: int) -> dict[
     validation scene's surface (:func:`~virdo_est.training.validation.estimated_deflection_error`: 300 of its
     surface nodes, the true force, cold from the training codes), at the 5 % of its nodes that it displaces most,
     relative to their displacement — ``{"scenes", "mean", "max"}``; None without held-out scenes, or where their
-    nodes are not the nominal shape's. Measured (``benchmarks/user_tools.py``'s tools): a three-tined fork's seeds
-    300 / 1 / 2 of one dataset 20 / 35 / 20 % here, 19 / 26 / 25 % tip error in replays of its simulated session; a
-    wide blade 15 % here, 19 % in its replay. It tells a bad model from a good one (seed 1), not one good model
-    from another; a check far above a tool's other seeds' is worth retraining with another ``--seed``."""
+    nodes are not the nominal shape's. Measured on ``benchmarks/user_tools.py``'s tools, one model per seed
+    (check / replay tip error): a three-tined fork's seeds 300, 1, 2, 301, 302 22 / 23, 36 / 27, 19 / 20, 33 / 41,
+    24 / 43 %; a wide blade's 300, 1, 2, 301 17 / 18, 10 / 10.5, 8 / 6.3, 19 / 32 %: the lowest check was the best
+    replay of each tool, but the check misorders some of the rest (it sees the whole surface of loads between the
+    spec's, the replay a partial view at the spec's own loads)."""
     from virdo_est.training.validation import estimated_deflection_error
 
     if not data.val or any(s.surface_nodes.shape != data.nominal[s.object_index].surface_nodes.shape
@@ -229,9 +230,7 @@ def train_best_seed(dataset: str | os.PathLike[str], out: str | os.PathLike[str]
     config's) as :func:`train_dataset` does, and keep the one whose :func:`estimate_check` is lowest: its model
     and side files are moved to ``out``'s paths (each by one rename), the others' deleted. The dataset must have
     held-out validation scenes (a user tool's validation blends): without them there is nothing to choose by.
-    Measured (``benchmarks/user_tools.py``'s sessions, one model per seed): the check ranked the seeds of a fork
-    (22 / 36 / 19 %; replay tip errors 23 / 27 / 20 %) and of a blade (17 / 10 / 8 %; 18.0 / 10.5 / 6.3 %) in the
-    order of their replays' tip errors."""
+    See :func:`estimate_check` for how well its figure foretells a replay's."""
     if seeds < 1:
         raise ConfigError(f"--seeds must be >= 1, got {seeds}")
     if kwargs.get("resume"):
