@@ -227,6 +227,10 @@ class SolverConfig:
     noise_floor_rel: float = 0.02
     """See ``noise_adapt``."""
 
+    def prior_std_of(self, code_std: np.ndarray) -> np.ndarray:
+        """The prior's std on c from the training codes' std: ``prior_inflate`` × it, at least ``prior_floor``."""
+        return np.maximum(self.prior_inflate * np.asarray(code_std, np.float64), self.prior_floor)
+
     def __post_init__(self) -> None:
         if self.noise_adapt is not None and not (math.isfinite(self.noise_adapt) and self.noise_adapt > 0):
             raise ConfigError(f"solver config: noise_adapt must be > 0 or None, got {self.noise_adapt}")
@@ -556,7 +560,7 @@ class Estimator:
         if prior_mean is None:
             prior_mean = code_mean if code_mean is not None else 0.0
         if prior_std is None:
-            prior_std = np.maximum(s.prior_inflate * code_std, s.prior_floor) if code_std is not None else 2.0
+            prior_std = s.prior_std_of(code_std) if code_std is not None else 2.0
         self.prior_source: Literal["model", "config", "broad"] = (
             "config" if s.prior_mean is not None or s.prior_std is not None
             else "model" if code_mean is not None else "broad"
@@ -602,7 +606,6 @@ class Estimator:
     def _set_noise(self, sigma: float) -> None:
         """Weigh the points as noise σ (normalised units) in the solves from now on: ``LMConfig.data_weight``
         (configured σ / σ)², the robust loss's threshold unchanged."""
-        self._sigma_now = sigma
         weight = (self._lm_base.noise_sigma / sigma) ** 2
         self.lm_config = replace(self.lm_config, data_weight=weight)
         for solver in {id(x): x for x in (self._solver, self._warm_solver)}.values():
@@ -626,7 +629,7 @@ class Estimator:
     def noise_sigma(self) -> float:
         """The noise scale σ the next solve weighs the points with (normalised SDF units;
         ``SolverConfig.noise_adapt``)."""
-        return self._sigma_now
+        return self._lm_base.noise_sigma / math.sqrt(self.lm_config.data_weight)
 
     def _adapt_noise(self, res: SolveResult) -> None:
         """After an accepted solve: σ from the recent solves' fitted residual scales (``noise_adapt``)."""
@@ -637,7 +640,7 @@ class Estimator:
         del self._noise_fits[: -s.noise_window]
         top = self._lm_base.noise_sigma
         sigma = min(top, max(s.noise_floor_rel * top, s.noise_adapt * float(np.median(self._noise_fits))))
-        if sigma != self._sigma_now:
+        if not math.isclose(sigma, self.noise_sigma, rel_tol=1e-12):
             self._set_noise(sigma)
 
     def reset(self) -> None:

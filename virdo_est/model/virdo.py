@@ -21,6 +21,7 @@ of s(x) with respect to c in k forward-mode passes (no autograd graph needed).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -266,6 +267,12 @@ class VirdoModel(nn.Module):
         return hypo_forward(x, theta_o).squeeze(-1)
 
     # ------------------------------------------------------------------ force module
+    def contact_codes(self, contact_sets: Sequence[np.ndarray]) -> np.ndarray:
+        """c = contact_feature(Q) of each contact set ``[(Mc, 3) normalised, …]`` → (n, k) float64 (no gradient)."""
+        with torch.no_grad():
+            return np.stack([self.contact_feature(torch.as_tensor(np.asarray(q, np.float32))[None])[0].double().numpy()
+                             for q in contact_sets])
+
     def record_code_statistics(self, contact_sets: dict[int, list[np.ndarray]]) -> None:
         """Set each listed object's ``code_mean`` / ``code_std``: the mean and std of c = contact_feature(Q) over
         its training contact sets ``{object index: [(Mc, 3) float32 normalised, …]}`` (the estimator's default
@@ -274,11 +281,7 @@ class VirdoModel(nn.Module):
         for idx, sets in contact_sets.items():
             if not sets:
                 continue
-            with torch.no_grad():
-                codes = np.stack([
-                    self.contact_feature(torch.as_tensor(np.asarray(q, np.float32))[None])[0].double().numpy()
-                    for q in sets
-                ])
+            codes = self.contact_codes(sets)
             if codes.shape[1] != k:
                 raise ConfigError(f"contact features have {codes.shape[1]} values, the model's k is {k}")
             self.objects[idx] = replace(

@@ -108,19 +108,14 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                     cds.append(float(model.sdf_deformed(x, theta_o, theta_d).abs().mean()))
                     continue
                 if vc.deform_metric in ("correspondence", "deflection"):  # D at each node against its nominal
-                    target = np.asarray(data.nominal[scene.object_index].surface_nodes, np.float32)
-                    if target.shape != tuple(x.shape[1:]):
-                        raise ConfigError(f"validation: {scene.name or 'a scene'} has {x.shape[1]} surface nodes, "
-                                          f"its nominal shape {len(target)}: the {vc.deform_metric} metric needs "
-                                          "the same nodes in the same order")
+                    target = _nominal_nodes(data, scene, vc.deform_metric).astype(np.float32)
                     moved = (x + model.deformation(x, theta_d))[0].numpy()
                     err = np.linalg.norm(moved - target, axis=1)
                     if vc.deform_metric == "correspondence":
                         cds.append(float(err.mean()))
                         continue
                     true = np.linalg.norm(scene.surface_nodes - target, axis=1)
-                    n_top = max(10, int(np.ceil(vc.deflection_top * len(true))))
-                    top = np.argsort(true)[-n_top:]  # the nodes that bend most: a tool's loaded ends
+                    top = _most_displaced(true, vc.deflection_top)
                     cds.append(float(err[top].mean() / max(float(true[top].mean()), 1e-12)))
                     continue
             fn = functools.partial(_deformed_fn, model, theta_o, theta_d)
@@ -128,6 +123,21 @@ def validate(model: VirdoModel, stage: str, data: TrainingData, config: TrainCon
                                          max_points=vc.max_points, rng=rng, inside_points=_inside(scene)))
     model.train()
     return float(np.mean(cds)) if cds else math.nan
+
+
+def _nominal_nodes(data: TrainingData, scene: Scene, metric: str) -> np.ndarray:
+    """The scene's nominal shape's surface nodes (S, 3) float64; ConfigError unless they are the scene's, in order."""
+    nominal = np.asarray(data.nominal[scene.object_index].surface_nodes, np.float64)
+    if nominal.shape != scene.surface_nodes.shape:
+        raise ConfigError(f"validation: {scene.name or 'a scene'} has {len(scene.surface_nodes)} surface nodes, its "
+                          f"nominal shape {len(nominal)}: the {metric} metric needs the same nodes in the same order")
+    return nominal
+
+
+def _most_displaced(displacement: np.ndarray, top: float) -> np.ndarray:
+    """Indices of the ``top`` fraction (at least 10) of the nodes with the largest ``displacement`` (S,): the
+    nodes that bend most, a tool's loaded ends."""
+    return np.argsort(displacement)[-max(10, int(np.ceil(top * len(displacement)))):]
 
 
 def estimated_deflection_error(
@@ -138,8 +148,7 @@ def estimated_deflection_error(
 
     As :class:`~virdo_est.estimator.Estimator` solves a frame cold — its prior on c (the training scenes' codes'
     mean and std, floored as ``SolverConfig.prior_floor``), its robust LM (``SolverConfig.lm``) to a tight
-    tolerance, started from the best of the training codes (:func:`~virdo_est.infer.best_start`), then again
-    with the points weighed by the fitted residual scale (``SolverConfig.noise_adapt``) — on
+    tolerance, started from the best of the training codes (:func:`~virdo_est.infer.best_start`) — on
     ``points`` of the scene's deformed surface nodes (normalised; the same draw for a scene at every call) with
     its true reaction; the estimate of a node is where the inverse deformation puts its nominal position
     (:meth:`VirdoModel.deformed_positions`). The scene's surface nodes must be its nominal shape's, in order.
@@ -154,44 +163,29 @@ def estimated_deflection_error(
     for sc in data.train:
         if sc.contact_points is not None:
             contacts.setdefault(sc.object_index, []).append(sc.contact_points)
+    table = {i: model.contact_codes(sets) for i, sets in contacts.items()}
     out = []
     with torch.no_grad():
-        table = {i: np.stack([model.contact_feature(torch.from_numpy(np.asarray(q, np.float32))[None])[0]
-                              .double().numpy() for q in sets]) for i, sets in contacts.items()}
         for j, scene in enumerate(scenes):
             obj = scene.object_index
-            nominal = np.asarray(data.nominal[obj].surface_nodes, np.float64)
+            nominal = _nominal_nodes(data, scene, "estimate")
             nodes = np.asarray(scene.surface_nodes, np.float64)
-            if nodes.shape != nominal.shape:
-                raise ConfigError(f"validation: {scene.name or 'a scene'} has {len(nodes)} surface nodes, its "
-                                  f"nominal shape {len(nominal)}: the estimate metric needs the same nodes in the "
-                                  "same order")
             c_train = table.get(obj, np.zeros((0, model.config.contact_dim)))
             if len(c_train):
-                mean = c_train.mean(axis=0)
-                std = np.maximum(solver_cfg.prior_inflate * c_train.std(axis=0), solver_cfg.prior_floor)
-            else:
-                mean, std = np.zeros(model.config.contact_dim), np.full(model.config.contact_dim, 2.0)
-            prior = LatentPrior.isotropic(mean, std)
+                prior = LatentPrior.isotropic(c_train.mean(axis=0), solver_cfg.prior_std_of(c_train.std(axis=0)))
+            else:  # the estimator's broad prior of a model file without training codes
+                prior = LatentPrior.isotropic(np.zeros(model.config.contact_dim), 2.0)
             rng = np.random.default_rng([seed, 13, j])
             pick = rng.choice(len(nodes), size=min(points, len(nodes)), replace=False)
             u = np.asarray(scene.reaction_N, np.float64)
-            theta_o = model.object_params([obj])
-            prob = VirdoLatentProblem(model, obj_idx=obj, theta_o=theta_o, points=nodes[pick].astype(np.float32),
-                                      force_N=u, prior=prior)
+            prob = VirdoLatentProblem(model, obj_idx=obj, theta_o=model.object_params([obj]),
+                                      points=nodes[pick].astype(np.float32), force_N=u, prior=prior)
             res = solver.solve(prob, init=best_start(prob, prior, c_train, lm))
-            if res.ok and solver_cfg.noise_adapt is not None:  # again, the points weighed as the estimator does
-                top_sigma = lm.noise_sigma
-                sigma = min(top_sigma, max(solver_cfg.noise_floor_rel * top_sigma,
-                                           solver_cfg.noise_adapt * res.noise_sigma))
-                weighed = dataclasses.replace(lm, data_weight=(top_sigma / sigma) ** 2)
-                res = LevenbergMarquardtSolver(weighed).solve(prob, init=res.c)
-            true = np.linalg.norm(nodes - nominal, axis=1)
-            n_top = max(10, int(np.ceil(top * len(true))))
-            idx = np.argsort(true)[-n_top:]
             if not res.ok:
                 out.append(1.0)  # no estimate: the nominal shape (its error is the whole deflection)
                 continue
+            true = np.linalg.norm(nodes - nominal, axis=1)
+            idx = _most_displaced(true, top)
             c = torch.from_numpy(np.asarray(res.c, np.float32))[None]
             theta_d = model.deform_params_from_contact(c, torch.from_numpy(u.astype(np.float32))[None], [obj])
             y, _ = model.deformed_positions(torch.from_numpy(nominal[idx].astype(np.float32))[None], theta_d)
