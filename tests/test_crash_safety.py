@@ -114,10 +114,13 @@ def test_killed_simulate_and_replay_leave_no_output(tmp_path: Path) -> None:
         kill_while_writing(proc, hidden(out), spread_s=spread)
         only_whole_outputs_left(out, names)
         for p in out.iterdir():  # the next replay starts from nothing (a temporary can be a folder)
+            # the writer process (replay.writeout.ConcurrentWriter) deletes its partial files itself once the killed
+            # pipeline's pipe closes, so one can vanish between the listing and its removal (seen once in CI on
+            # 2026-12-24: an .rrd partial): gone is what this cleanup wants
             if p.is_dir():
-                shutil.rmtree(p)
+                shutil.rmtree(p, ignore_errors=True)
             else:
-                p.unlink()
+                p.unlink(missing_ok=True)
     res = runner.invoke(main, args)
     assert res.exit_code == 0, res.output
     for n in names:
