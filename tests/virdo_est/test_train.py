@@ -4,6 +4,7 @@ early stopping, outputs, and the dataset adapter."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 from pathlib import Path
@@ -19,7 +20,7 @@ import virdo_est.train as train_mod
 import virdo_est.training.loop as loop_mod
 import virdo_est.training.losses as losses_mod
 from virdo_est.errors import ConfigError, DatasetError, ModelFileError
-from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, PointNetConfig, VirdoModel
+from virdo_est.model import HyperNetConfig, HypoNetConfig, ModelConfig, ObjectInfo, PointNetConfig, VirdoModel
 from virdo_est.model.io import load_model
 from virdo_est.model.losses import LossWeights
 from virdo_est.train import (
@@ -34,6 +35,7 @@ from virdo_est.train import (
     training_data_from_dataset,
     write_loss_curves,
 )
+from virdo_est.training.data import _make_batch
 
 # The stated accuracy of the smoke training (normalised units; the shapes span ~1.1): on held-out forces,
 # mean |s| on the true deformed surface < 2e-3 and at most half of what the same model gives with D
@@ -541,3 +543,100 @@ def test_estimate_validation_is_the_deflection_error_of_the_code_solved_from_the
     bad = dataclasses.replace(data, val=[scene(y0[:-1], contacts[0], "short")])
     with pytest.raises(ConfigError, match="same nodes in the same order"):
         validate(model, "deform", bad, cfg, 0)
+
+
+def test_node_term_is_the_distance_of_each_moved_node_from_its_nominal_node(
+    data: TrainingData, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``LossWeights.nodes``: weight × mean ‖y + D(y) − ȳ‖ over the scenes' surface nodes — the full mean
+    displacement where D is zero, none where D maps every node home, half where it goes half the way; a scene
+    whose nodes are not its nominal shape's (another count) adds nothing. Exact up to float32 rounding (1e-5 of
+    displacements ~0.2)."""
+    obj = 0
+    nominal = data.nominal[obj]
+    a = np.deg2rad(30.0)  # the nodes turned about z and stretched: y = A ȳ (a field D(y) = frac (A⁻¹y − y))
+    A = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.1]], np.float32)
+    moved = nominal.surface_nodes @ A.T
+    scene = dataclasses.replace(data.train[obj], object_index=obj, surface_nodes=moved)
+    model = VirdoModel(smoke_config().model, data.objects)
+    nodes = [s.surface_nodes for s in data.nominal]
+    weights = LossWeights(nodes=2.0, nodes_per_scene=len(moved), chamfer=0.0, correction=0.0)
+    batch = _make_batch([scene], 100, np.random.default_rng(0))
+    inv = torch.from_numpy(np.linalg.inv(A).T.astype(np.float32))
+
+    def field(x: torch.Tensor, theta: object, frac: float) -> torch.Tensor:
+        return frac * (x @ inv - x)
+
+    disp = float(np.linalg.norm(moved - nominal.surface_nodes, axis=1).mean())
+    for frac in (0.0, 1.0, 0.5):
+        monkeypatch.setattr(model, "deformation", functools.partial(field, frac=frac))
+        terms = losses_mod.deform_loss(model, batch, weights, nominal_nodes=nodes, rng=np.random.default_rng(1),
+                                       object_trainable=False)
+        assert float(terms["nodes"]) == pytest.approx(2.0 * (1.0 - frac) * disp, abs=1e-5)
+    other = dataclasses.replace(scene, surface_nodes=scene.surface_nodes[:-1])
+    batch = _make_batch([other], 100, np.random.default_rng(0))
+    terms = losses_mod.deform_loss(model, batch, weights, nominal_nodes=nodes, rng=np.random.default_rng(1),
+                                   object_trainable=False)
+    assert float(terms["nodes"]) == 0.0
+    assert "nodes" not in losses_mod.deform_loss(model, batch, LossWeights(), nominal_nodes=nodes,
+                                                 rng=np.random.default_rng(1), object_trainable=False)
+
+
+def test_node_term_teaches_a_slide_the_surface_cannot_show() -> None:
+    """A sphere turned 20° about z under load: its surface and SDF are the nominal ones, only the nodes moved
+    (a tangential displacement, as a bent tine's tip slides along its face). Without the node term D has nothing
+    to learn and the correspondence error stays at the nodes' mean displacement (0.15); with it (weight 3000, 150
+    steps), it falls below half of that. Measured (this seed): 0.150 without, 0.038 with."""
+    from test_train_shapes import make_scene
+
+    from virdo_est.training.validation import validate
+
+    rng = np.random.default_rng(5)
+    nominal = make_scene("sphere", 0, None, rng, name="sphere/nominal")
+    a = np.deg2rad(20.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]], np.float32)
+    turned = nominal.surface_nodes @ rot.T
+    top = turned[turned[:, 2] > turned[:, 2].max() - 0.08]
+    loads = [np.array(v, float) for v in ([0, 0, -1.0], [0, 0, -1.2], [0, 0, -0.8], [0, 0, -1.1])]
+    scenes = [dataclasses.replace(nominal, surface_nodes=turned, contact_points=top[rng.choice(len(top), 24)],
+                                  reaction_N=u, name=f"sphere/bc{j}") for j, u in enumerate(loads)]
+    objects = [ObjectInfo("sphere", np.zeros(3), 0.1, nominal.surface_nodes[:50], np.array([[0, 1, 2]]))]
+    sphere = TrainingData(objects=objects, nominal=[nominal], train=scenes, val=scenes[:1])
+    mean_disp = float(np.linalg.norm(turned - nominal.surface_nodes, axis=1).mean())
+    errors = {}
+    for w in (0.0, 3000.0):
+        cfg = smoke_config(nominal_epochs=150, deform_epochs=150)
+        losses = dataclasses.replace(cfg.deform.losses, nodes=w)
+        cfg = dataclasses.replace(cfg, deform=dataclasses.replace(cfg.deform, losses=losses),
+                                  validation=ValidationConfig(resolution=32, deform_metric="correspondence"))
+        model = train(sphere, config=cfg, progress=False).model
+        errors[w] = validate(model, "deform", sphere, cfg, 0)
+    assert errors[0.0] > 0.7 * mean_disp, (errors, mean_disp)
+    assert errors[3000.0] < 0.5 * mean_disp, (errors, mean_disp)
+
+
+def test_fold_term_is_the_hinge_on_the_jacobian_determinant_of_the_map_home(data: TrainingData) -> None:
+    """``LossWeights.fold``: weight × mean max(0, fold_det − det(I + ∂D/∂y)) over the scenes' surface nodes, the
+    Jacobian by forward mode; against det of the Jacobian by reverse-mode autograd, node by node (float32: 1e-4).
+    With the threshold above every node's det the hinge is the mean gap; below all of them, 0."""
+    obj = 0
+    scene = dataclasses.replace(data.train[obj], object_index=obj, surface_nodes=data.nominal[obj].surface_nodes)
+    torch.manual_seed(0)
+    model = VirdoModel(smoke_config().model, data.objects)
+    batch = _make_batch([scene], 100, np.random.default_rng(0))
+    with torch.no_grad():
+        c = model.contact_feature(batch.Q, batch.Q_mask)
+        theta_d = model.deform_params(model.force_code(c, batch.u), batch.obj, batch.u)
+    y = torch.from_numpy(scene.surface_nodes[:200]).requires_grad_(True)
+    D = model.deformation(y[None], theta_d)[0]
+    rows = [torch.autograd.grad(D[:, i].sum(), y, retain_graph=True)[0] for i in range(3)]  # ∂D_i/∂y per node
+    det = torch.linalg.det(torch.eye(3) + torch.stack(rows, dim=1)).detach().numpy()
+    sub = dataclasses.replace(scene, surface_nodes=scene.surface_nodes[:200])
+    batch = _make_batch([sub], 100, np.random.default_rng(0))
+    for fold_det, want in ((float(det.max()) + 0.5, float(np.mean(det.max() + 0.5 - det))),
+                           (float(det.min()) - 0.1, 0.0)):
+        weights = LossWeights(fold=3.0, fold_det=fold_det, nodes_per_scene=200, chamfer=0.0, correction=0.0)
+        terms = losses_mod.deform_loss(model, batch, weights, nominal_nodes=[sub.surface_nodes],
+                                       rng=np.random.default_rng(1), object_trainable=False)
+        assert float(terms["fold"]) == pytest.approx(3.0 * want, abs=1e-4)
+        assert "nodes" not in terms

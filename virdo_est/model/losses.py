@@ -46,6 +46,21 @@ class LossWeights:
     """k_cd: bidirectional mean-squared Chamfer distance CD(P + D(P), P̄*) (deformation stage only)."""
     correction: float = 1.0
     """λ_c: weight of the minimal-correction prior on D (deformation stage only)."""
+    nodes: float = 0.0
+    """Weight of the node-correspondence term (deformation stage only; 0 = off, the paper's losses): the mean
+    distance of y + D(y) from the node's nominal position over a draw of ``nodes_per_scene`` of the scene's FEM
+    surface nodes y (normalised units; scenes whose nodes are not their nominal shape's, in order, are skipped).
+    The SDF and Chamfer terms cannot see a surface point sliding along the surface; the FEM's nodes say where
+    each one went."""
+    nodes_per_scene: int = 500
+    """See ``nodes`` (and ``fold``)."""
+    fold: float = 0.0
+    """Weight of the fold term (deformation stage only; 0 = off): mean(max(0, ``fold_det`` − det(I + ∂D/∂y)))
+    over the same draw of surface nodes y. An elastic tool's strains are small, so the map y ↦ y + D(y) from the
+    deformed to the nominal shape keeps volumes (det ≈ 1); where the learnt map folds (det ≤ 0) a nominal point has
+    no single deformed position and the mesh step cannot converge there. The hinge leaves an unfolded map alone."""
+    fold_det: float = 0.75
+    """See ``fold``."""
     correction_form: Literal["frobenius", "mean_norm"] = "frobenius"
     """``frobenius``: √(Σ‖D(x)‖²) over all query points (the public code); ``mean_norm``: mean ‖D(p)‖ over
     on-surface points (the paper's formula)."""

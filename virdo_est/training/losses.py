@@ -11,6 +11,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from virdo_est.model.hyper import HypoParams, hypo_forward_tangent
 from virdo_est.model.losses import (
     LossWeights,
     chamfer_distance,
@@ -50,8 +51,9 @@ def deform_loss(
 
     SDF terms through D (s = O(x + D(x)), normals w.r.t. x); Chamfer between the scene's on-surface query
     points moved by D and as many points drawn from the object's nominal surface (``nominal_nodes[i]``
-    (S, 3)); the minimal-correction prior; hypo prior on θ_d (and θ_o when trainable); latent priors on z,
-    c (and α when trainable).
+    (S, 3)); where weighted, the node-correspondence and fold terms at a draw of the scenes' surface nodes
+    (:class:`LossWeights` ``nodes``, ``fold``); the minimal-correction prior; hypo prior on θ_d (and θ_o when
+    trainable); latent priors on z, c (and α when trainable).
     """
     assert batch.Q is not None
     assert batch.u is not None
@@ -82,6 +84,13 @@ def deform_loss(
             tree = cKDTree(target_all[pick].astype(np.float64))
             cds.append(chamfer_distance(moved, target, tree_b=tree))
         terms["chamfer"] = weights.chamfer * torch.stack(cds).mean()
+    if weights.nodes or weights.fold:
+        corr, fold = _node_terms(model, batch, theta_d, nominal_nodes, rng, per_scene=weights.nodes_per_scene,
+                                 fold_det=weights.fold_det if weights.fold else None)
+        if weights.nodes:
+            terms["nodes"] = weights.nodes * corr
+        if weights.fold:
+            terms["fold"] = weights.fold * fold
     if weights.correction:
         terms["correction"] = weights.correction * correction_prior(D, batch.valid, batch.on,
                                                                     weights.correction_form)
@@ -90,3 +99,42 @@ def deform_loss(
     codes = [z, c, alpha] if object_trainable else [z, c]
     terms["latent"] = weights.latent * latent_prior(codes)
     return terms
+
+
+def _node_terms(
+    model: VirdoModel, batch: _Batch, theta_d: HypoParams, nominal_nodes: Sequence[np.ndarray],
+    rng: np.random.Generator, *, per_scene: int, fold_det: float | None,
+) -> tuple[Tensor, Tensor]:
+    """At a draw of each scene's surface nodes y (nominal positions ȳ), mean over the batch's scenes of
+    (mean ‖y + D(y) − ȳ‖, mean max(0, fold_det − det(I + ∂D/∂y))); the second 0 when ``fold_det`` is None.
+    Scenes whose nodes are not their nominal shape's (another node count) count 0."""
+    B = len(batch.scenes)
+    n = max(1, per_scene)
+    y = np.zeros((B, n, 3), np.float32)
+    target = np.zeros((B, n, 3), np.float32)
+    mask = np.zeros((B, n), bool)
+    for b, scene in enumerate(batch.scenes):
+        nominal = nominal_nodes[scene.object_index]
+        nodes = scene.surface_nodes
+        if nodes is None or len(nodes) == 0 or nominal.shape != nodes.shape:
+            continue
+        pick = rng.choice(len(nodes), size=min(n, len(nodes)), replace=False)
+        y[b, : len(pick)] = nodes[pick]
+        target[b, : len(pick)] = nominal[pick]
+        mask[b, : len(pick)] = True
+    zero = torch.zeros(())
+    if not mask.any():
+        return zero, zero
+    m = torch.from_numpy(mask).to(torch.float32)
+    count = m.sum(dim=1).clamp_min(1.0)
+    yt = torch.from_numpy(y)
+    if fold_det is None:
+        D = model.deformation(yt, theta_d)
+        fold = zero
+    else:  # D and its 3 forward-mode tangents: column j of ∂D/∂y
+        eye = torch.eye(3, dtype=yt.dtype)
+        D, dD = hypo_forward_tangent(yt, theta_d, dx=eye.reshape(3, 1, 1, 3).expand(3, B, n, 3))
+        det = torch.linalg.det(eye + dD.permute(1, 2, 3, 0))
+        fold = ((torch.relu(fold_det - det) * m).sum(dim=1) / count).mean()
+    err = (yt + D - torch.from_numpy(target)).norm(dim=-1)
+    return ((err * m).sum(dim=1) / count).mean(), fold
