@@ -12,7 +12,7 @@ from replay.errors import ReplayError
 from replay.results import FrameResult
 from virdo_est.files import atomic_write_figure
 
-__all__ = ["flag_counts", "write_png_report"]
+__all__ = ["filled_counts", "flag_counts", "write_png_report"]
 
 
 def flag_counts(results: Sequence[FrameResult]) -> dict[str, int]:
@@ -24,6 +24,13 @@ def flag_counts(results: Sequence[FrameResult]) -> dict[str, int]:
             key = r.estimate.status.value
             counts[key] = counts.get(key, 0) + 1
     return dict(sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
+def filled_counts(results: Sequence[FrameResult]) -> dict[str, int]:
+    """{``frames``: frames with mesh vertices filled from their neighbours, ``vertices_max``: the most in one
+    frame} (``ShapeEstimate.shape_filled``); {} when no frame had any."""
+    filled = [r.estimate.shape_filled for r in results if r.estimate.shape_filled]
+    return {"frames": len(filled), "vertices_max": max(filled)} if filled else {}
 
 
 def write_png_report(results: Sequence[FrameResult], path: Path, *, truth_path: Path | None, title: str) -> None:

@@ -100,6 +100,10 @@ class ReplayReport:
     ``notes``: the preprocessor's notes). ``flags`` counts the flagged frames by their estimate's status (the
     reason a frame was flagged: its counts add up to ``frames_flagged``)."""
 
+    shape_filled: dict[str, int] = field(default_factory=dict)
+    """Frames whose mesh had vertices filled from their neighbours, where the inverse deformation did not converge
+    (``ShapeConfig.max_filled``): {``frames``: how many, ``vertices_max``: the most in one frame}; {} if none."""
+
     @property
     def realtime_factor_after_start(self) -> float:
         """Recording duration ÷ the wall time after the start-up (``stage_s["start"]``): the rate a long recording

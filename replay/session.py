@@ -37,7 +37,7 @@ from replay.align import Prefetch, first_frames
 from replay.errors import ReplayError
 from replay.options import ReplayOptions
 from replay.records import Frame
-from replay.report import flag_counts, write_png_report
+from replay.report import filled_counts, flag_counts, write_png_report
 from replay.results import FrameResult, ReplayReport, StageTimes
 from replay.tare import auto_tare_rest
 from virdo_est.files import atomic_write
@@ -377,6 +377,9 @@ class ReportAccumulator:
     def flag_counts(self) -> dict[str, int]:
         return flag_counts(self.results)
 
+    def filled_counts(self) -> dict[str, int]:
+        return filled_counts(self.results)
+
     def write_png(self, path: Path, *, truth_path: Path | None, title: str) -> None:
         write_png_report(self.results, path, truth_path=truth_path, title=title)
 
@@ -595,6 +598,7 @@ class ReplaySession:
             evaluation_s=evaluation_s,
             tare_rest=tare_rest,
             input_notes={**flags, **({'notes': len(pre.notes)} if pre.notes else {})},
+            shape_filled=report.filled_counts(),
         )
         if opts.json_report is not None:
             atomic_write(opts.json_report, json.dumps(result.to_dict(), indent=2, default=str) + "\n")

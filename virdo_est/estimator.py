@@ -335,12 +335,22 @@ class ShapeConfig:
     on 6 / 6 / 3 / 0 and 6 / 6 / 2 / 0, but at 100–500 σ it ran 32–33 iterations, 0.85–4.7 s a frame (the
     former paper-head model: up to 7.6 s). Codes farther than ``GuardConfig.envelope_sigma`` (25) are flagged
     before they reach the mesh."""
+    max_filled: float = 0.01
+    """Where the inverse deformation leaves at most this fraction of the mesh's vertices (at least one) above
+    ``tol`` after both solvers, those vertices are filled — each gets the mean deflection of its converged
+    neighbours on the mesh (rings outwards until one has some) — and the frame's shape stands, with the count in
+    ``ShapeEstimate.shape_filled``; more, and the frame is ``shape_not_converged``. On a replayed three-tined fork
+    (a model whose D kinks at the tines' square ends) 36 of 150 frames were flagged for 1–20 of 1904 vertices,
+    nearly all on the tine ends' edges, at 1–50× the tolerance; a flagged frame's whole shape was the previous
+    frame's. 0 = flag every such frame."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
 
     def __post_init__(self) -> None:
         if self.fallback_max_iter < 0:
             raise ConfigError(f"shape config: fallback_max_iter must be >= 0, got {self.fallback_max_iter}")
+        if not 0 <= self.max_filled < 0.5:
+            raise ConfigError(f"shape config: max_filled must be in [0, 0.5), got {self.max_filled}")
         if not self.tol > 0 or self.max_iter < 1 or self.marching_cubes_resolution < 8:
             raise ConfigError(f"shape config: tol > 0, max_iter >= 1, marching_cubes_resolution >= 8: {self}")
         if not self.max_edge_m > 0:
@@ -661,6 +671,9 @@ class Estimator:
         self._last_good_force: np.ndarray | None = None  # the force of the last fused frame (in range)
         self.last_shape_iterations = 0
         """Newton iterations of the last :meth:`shape_from_latent` call."""
+        self.last_shape_filled = 0
+        """Vertices the last :meth:`shape_from_latent` call filled from their neighbours (``max_filled``)."""
+        self._neighbours: list[np.ndarray] | None = None
 
     # --------------------------------------------------------------------------------------- helpers
     def _prepare_points(self, points_m: Any, index: int) -> np.ndarray:
@@ -891,9 +904,49 @@ class Estimator:
                 x[:, left] = x_left
                 converged = bool(report.converged)
                 work += report.iterations
+            failed = np.zeros(0, dtype=np.int64)
+            if not converged and bool(torch.isfinite(x).all()):
+                rn_v = (x + hypo_forward(x, theta_d) - p).norm(dim=-1)[0]
+                failed = torch.nonzero(rn_v > cfg.tol).flatten().numpy()
         self.last_shape_iterations = work
+        self.last_shape_filled = 0
         verts_m = self.info.to_metres(x[0].numpy())
-        return verts_m, verts_m - self.nominal_m, converged
+        defl = verts_m - self.nominal_m
+        if not converged and 0 < len(failed) <= max(1, int(cfg.max_filled * len(defl))) and cfg.max_filled > 0:
+            filled = self._fill_from_neighbours(defl, failed)
+            if filled is not None:
+                self.last_shape_filled = len(failed)
+                return self.nominal_m + filled, filled, True
+        return verts_m, defl, converged
+
+    def _fill_from_neighbours(self, defl: np.ndarray, failed: np.ndarray) -> np.ndarray | None:
+        """``defl`` (V, 3) with each ``failed`` vertex's deflection the mean of its converged mesh neighbours' (a
+        filled vertex counts as converged for the next ring); None where some failed vertex has no converged
+        vertex in its connected part of the mesh."""
+        if self._neighbours is None:
+            V = len(self.nominal)
+            f = np.asarray(self.faces, dtype=np.int64)
+            edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+            edges = np.concatenate([edges, edges[:, ::-1]])
+            order = np.argsort(edges[:, 0], kind="stable")
+            edges = edges[order]
+            starts = np.searchsorted(edges[:, 0], np.arange(V + 1))
+            self._neighbours = [np.unique(edges[starts[v]:starts[v + 1], 1]) for v in range(V)]
+        out = defl.copy()
+        good = np.ones(len(defl), dtype=bool)
+        good[failed] = False
+        todo = list(failed)
+        while todo:
+            ready = [(v, nb[good[nb]]) for v in todo for nb in (self._neighbours[v],) if good[nb].any()]
+            if not ready:
+                return None
+            for v, nb in ready:
+                out[v] = out[nb].mean(axis=0)
+            for v, _ in ready:
+                good[v] = True
+            done = {v for v, _ in ready}
+            todo = [v for v in todo if v not in done]
+        return out
 
     def _inverse_jacobian(self, x: Tensor, theta_d: HypoParams) -> Tensor:
         """(1, V, 3, 3) inverses of I + ∂D/∂x at x (1, V, 3); identity where singular."""
@@ -918,7 +971,7 @@ class Estimator:
     ) -> ShapeEstimate:
         k = self.k
         u = force if force is not None else np.asarray(self.model.u_mean.detach().double().numpy())
-        shape_iterations = 0
+        shape_iterations = shape_filled = 0
         if c is None or not np.all(np.isfinite(c)):
             verts, defl, conv = self.nominal_m.copy(), np.zeros_like(self.nominal_m), True
             latent = np.full(k, np.nan)
@@ -926,6 +979,7 @@ class Estimator:
         else:
             verts, defl, conv = self.shape_from_latent(c, u, init=self._last_vertices)
             shape_iterations = self.last_shape_iterations
+            shape_filled = self.last_shape_filled
             if conv:
                 self._last_good_vertices = verts
             else:  # within the caps: the previous converged shape, or the nominal one
@@ -951,7 +1005,7 @@ class Estimator:
             measurement_cov=None if res is None or not res.ok else res.covariance[:k, :k].copy(),
             solve_status=None if res is None else res.status, filter_status=fstatus, force_source=force_source,
             num_points=int(num_points), solve_time_s=float(solve_time_s), smoothed=smoothed,
-            shape_converged=conv, shape_iterations=int(shape_iterations),
+            shape_converged=conv, shape_iterations=int(shape_iterations), shape_filled=int(shape_filled),
         )
 
     # --------------------------------------------------------------------------------------- step

@@ -133,6 +133,9 @@ class ShapeEstimate:
     shape_iterations: int = 0
     """Newton iterations of the inverse deformation for this frame's mesh (the chord iterations plus those of
     the float64 fall-back): with ``iterations``, the frame's work, bounded by the config's caps."""
+    shape_filled: int = 0
+    """Mesh vertices where the inverse deformation did not converge and whose deflection is their converged
+    neighbours' mean (``ShapeConfig.max_filled``); 0 for a frame whose every vertex converged."""
     envelope_distance: float = float("nan")
     """Distance of the solve's code from the training codes' mean in their (floored) stds; NaN without a solve
     or without training-code statistics."""

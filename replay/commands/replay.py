@@ -27,6 +27,10 @@ def _summary_table(report: object) -> str:
     lines += [f"model note        {n}" for n in report.model_notes]
     if report.flags:  # flagged frames by reason, largest count first
         lines.append("flagged by reason " + ", ".join(f"{k} {v}" for k, v in report.flags.items()))
+    if report.shape_filled:
+        lines.append(f"mesh              {report.shape_filled['frames']} frame(s) with vertices filled from their "
+                     f"neighbours where the inverse deformation did not converge (at most "
+                     f"{report.shape_filled['vertices_max']} in a frame)")
     if report.input_notes:
         lines.append("input notes       " + ", ".join(f"{k} {v}" for k, v in sorted(report.input_notes.items())))
     if report.accuracy is not None:

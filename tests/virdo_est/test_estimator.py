@@ -304,6 +304,49 @@ def test_shape_fallback_goes_on_from_the_chord_result_at_the_unconverged_vertice
     assert np.abs(verts - ref_m).max() < 1e-5 * model.objects[0].scale_m
 
 
+def test_a_few_unconverged_vertices_are_filled_from_their_neighbours(
+    model: VirdoModel, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Where both solvers leave at most ``ShapeConfig.max_filled`` of the vertices above the tolerance (here the
+    fallback's first vertices pushed off their solution), those vertices take their converged neighbours' mean
+    deflection and the shape stands, the count in ``last_shape_filled``; more, and the shape has not converged.
+    On this smooth field (a 162-vertex sphere) a filled vertex is within 5 % of its own deflection of the exact
+    one (measured: 0.2–0.6 %)."""
+    cfg = EstimatorConfig(shape=ShapeConfig(tol=1e-6, max_iter=1, fallback_max_iter=8, max_filled=0.05))
+    est = Estimator(model, object="ball", config=cfg)
+    c = np.random.default_rng(6).normal(0, 0.1, K)
+    ref_m, converged = _reference_shape(model, est, c)
+    assert converged
+    real = model.deformed_positions
+    spoiled: list[int] = []
+    m = {"n": 3}
+
+    def spoil(p: torch.Tensor, theta: object, **kw: object):  # type: ignore[no-untyped-def]
+        x, report = real(p, theta, **kw)  # type: ignore[arg-type]
+        n = min(m["n"], int(p.shape[1]))
+        rows = np.asarray(p[0, :n].numpy(), np.float64)
+        spoiled[:] = [int(np.argmin(np.linalg.norm(est.nominal - r, axis=1))) for r in rows]
+        x = x.clone()
+        x[0, :n] += 0.1
+        return x, dataclasses.replace(report, converged=False)
+
+    monkeypatch.setattr(model, "deformed_positions", spoil)
+    verts, defl, ok = est.shape_from_latent(c, U)
+    assert ok
+    assert est.last_shape_filled == 3 == len(set(spoiled))
+    true_defl = ref_m - est.nominal_m
+    err = np.linalg.norm(defl[spoiled] - true_defl[spoiled], axis=1)
+    assert (err < 0.05 * np.linalg.norm(true_defl[spoiled], axis=1)).all(), err
+    others = np.setdiff1d(np.arange(len(verts)), spoiled)
+    assert np.abs(verts[others] - ref_m[others]).max() < 1e-5 * model.objects[0].scale_m  # untouched
+    m["n"] = 9  # above 5 % of 162 vertices: not filled
+    _, _, ok = est.shape_from_latent(c, U)
+    assert not ok
+    assert est.last_shape_filled == 0
+    with pytest.raises(ConfigError, match="max_filled"):
+        ShapeConfig(max_filled=0.5)
+
+
 def test_free_space_samples_lie_on_the_camera_rays(model: VirdoModel) -> None:
     import json
 
