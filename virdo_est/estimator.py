@@ -139,8 +139,12 @@ class SolverConfig:
 
     method: Literal["lm", "gauss_newton", "adam"] = "lm"
     """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
-    lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy"))
-    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with the Cauchy loss, as its influence falls
+    lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy", step_tolerance=0.1, cost_tolerance=0.05))
+    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with tight tolerances (step 0.1, cost 0.05
+    instead of 4 / 2: a warm-started solve that stops ~2 std short of each frame's optimum lags a moving load; on the
+    user tools' sessions, ``benchmarks/solve_variants.py``, models trained with the node term, the fork's tip error
+    over four training seeds 15.6 / 23.5 / 20.9 / 14.4 → 13.0 / 19.9 / 20.5 / 11.6 %, the blade's 4.3 → 4.2 %, for
+    2.2–2.8× the LM iterations, +50–80 % solve time) and the Cauchy loss, as its influence falls
     off for far points (fingers, table, clutter) where Huber's stays constant. Measured with the shipped (linear-head)
     model on held-out sequences (``benchmarks/estimator_guards.py --frames 60``): with 30 % such points (``--objects
     spatula,slotted_turner,pole --outliers 0.3 --variants guarded,huber``) Cauchy took a median of 2–3 linearisations

@@ -23,6 +23,16 @@ built-in tools (cpu profile, quick dataset, whose off-surface samples are mostly
 the s ≈ 0 minimum even at 1e5 (off L1 0.048 after 400 steps) and learn at 3e4 (0.010 after 300 steps,
 83 % of inside points predicted inside)."""
 
+CPU_NODE_WEIGHT = 1e3
+"""Weight of the node-correspondence term (``LossWeights.nodes``) in the shipped CPU schedules: stage 2 also fits
+y + D(y) to each FEM surface node's nominal position. The SDF and Chamfer terms cannot see a point slide along
+the surface, and on the user tools they left it free: with each training BC's own contact code a three-tined
+fork's deformation field was 20 % off at its most displaced nodes, mostly across the true displacement. Measured
+(``benchmarks/user_tools.py``, the same datasets and sessions, seed 300): replayed tip error fork 23 → 16 %, wide
+blade 18 → 4 %, spatula 4 → 3 %, surfaces 0.20 / 0.18 / 0.14 → 0.14 / 0.10 / 0.11 mm; fork seeds 302 / 1: 43 → 21
+%, 27 → 14 %. At 3e3 the fork read 23 % (seed 300), at 3e4 (the on-surface weight) the field folded and the
+mesh step failed. The paper profile keeps the paper's losses (0)."""
+
 LR_FINAL_REL = 0.05
 """Where the shipped CPU schedule's stage 2 learning rate ends (a fraction of its 5e-4, half-cosine decay over
 the stage's epoch cap; :attr:`StageConfig.lr_final_rel`). At a constant 5e-4 a user tool's validation error
@@ -194,17 +204,17 @@ class TrainConfig:
     def for_profile(cls, profile: str = "cpu", *, quick: bool = False, head: str | None = None) -> TrainConfig:
         """The shipped schedules.
 
-        ``cpu``: the cpu network profile; Adam lr 1e-3 (stage 1) / 5e-4 (stage 2) — the public 1e-4 / 5e-5
-        are far too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`; stage 1 takes 2 scenes ×
-        3000 points per step (many small steps fit the nominal shapes faster than few large ones), stage 2
-        4 scenes × 3000 points; each stage is capped in wall time (15 + 40 min) so 6 objects × 20 BCs train
-        in ≤ 60 min on 2 cores. Stage 2 is validated every 300 steps at the most often, on the on-surface error
-        (:class:`ValidationConfig`): with the CD a user tool's stage 2 ended after 160–300 steps, its deformation
-        a third to a half learnt (on a three-tined fork's training loads, with their own contact codes, 43 %
-        error at the loaded tine's end against 11 % after 620 steps). Where there are held-out validation scenes
-        (a user tool's validation blends) it may take 4500 steps whatever the dataset's size (150 epochs of the
-        built-in dataset; a user tool's 18 scenes: 900 epochs), stopped when they stop improving; its learning
-        rate decays to :data:`LR_FINAL_REL` of 5e-4 over the stage (half cosine).
+        ``cpu``: the cpu network profile; Adam lr 1e-3 (stage 1) / 5e-4 (stage 2) — the public 1e-4 / 5e-5 are far
+        too slow for a CPU-hour; on-surface weight :data:`CPU_SDF_WEIGHT`, node-correspondence weight
+        :data:`CPU_NODE_WEIGHT`; stage 1 takes 2 scenes × 3000 points per step (many small steps fit the nominal
+        shapes faster than few large ones), stage 2 4 scenes × 3000 points; each stage is capped in wall time (15 +
+        40 min) so 6 objects × 20 BCs train in ≤ 60 min on 2 cores. Stage 2 is validated every 300 steps at the most
+        often, on the on-surface error (:class:`ValidationConfig`): with the CD a user tool's stage 2 ended after
+        160–300 steps, its deformation a third to a half learnt (on a three-tined fork's training loads, with their
+        own contact codes, 43 % error at the loaded tine's end against 11 % after 620 steps). Where there are
+        held-out validation scenes (a user tool's validation blends) it may take 4500 steps whatever the dataset's
+        size (150 epochs of the built-in dataset; a user tool's 18 scenes: 900 epochs), stopped when they stop
+        improving; its learning rate decays to :data:`LR_FINAL_REL` of 5e-4 over the stage (half cosine).
         ``paper``: the paper-sized network with the public code's schedule (GPU-sized).
         ``quick``: ~1 minute in all (smoke runs).
         """
@@ -213,7 +223,7 @@ class TrainConfig:
             model = dataclasses.replace(model, deform_head=head)
         if profile == "paper" and not quick:
             return cls(model=model)
-        losses = LossWeights(sdf=CPU_SDF_WEIGHT)
+        losses = LossWeights(sdf=CPU_SDF_WEIGHT, nodes=CPU_NODE_WEIGHT)  # (the nodes term acts in stage 2 only)
         nominal = StageConfig(epochs=2000, lr=1e-3, scenes_per_step=2, points_per_scene=3000, val_every=100,
                               patience=5, time_budget_s=900.0, losses=losses)
         deform = StageConfig(epochs=150, lr=5e-4, scenes_per_step=4, points_per_scene=3000, val_every=10,
