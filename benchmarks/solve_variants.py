@@ -7,7 +7,8 @@ frames; the model vertex nearest the true tip, as ``benchmarks/user_tools.py`` a
 it), the LM iterations per frame and the estimation time (one torch thread):
 
 - ``default``: the replay's own settings (its figure must equal the replay's);
-- ``tol 1.0/0.5``, ``tol 0.1/0.05``: tighter LM step / cost tolerances (``LMConfig``; defaults 4 / 2);
+- ``tol 4/2``, ``tol 1.0/0.5``, ``tol 0.1/0.05``: LM step / cost tolerances (``SolverConfig.lm``; the default is
+  0.1 / 0.05 since 2026-12-24, 4 / 2 before);
 - ``true force``: the sidecar's fixture reaction instead of the F/T-derived force;
 - ``whole surface``: 300 noise-free points of the frame's whole true surface instead of the crop;
 - ``both``: the true force and the whole surface;
@@ -97,7 +98,7 @@ def main() -> None:
     acc = rep.accuracy or {}
     print(f"{args.log}: {len(frames)} frames; the replay's tip error "
           f"{100 * float(acc.get('tip_deflection_err_frac', float('nan'))):.1f} %")
-    for label, cfg, kw in [("default", base, {}), ("tol 1.0/0.5", tol(1.0, 0.5), {}),
+    for label, cfg, kw in [("default", base, {}), ("tol 4/2", tol(4.0, 2.0), {}), ("tol 1.0/0.5", tol(1.0, 0.5), {}),
                            ("tol 0.1/0.05", tol(0.1, 0.05), {}), ("true force", base, {"true_force": True}),
                            ("whole surface", base, {"whole": True}),
                            ("both", base, {"true_force": True, "whole": True}),
