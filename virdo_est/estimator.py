@@ -344,9 +344,9 @@ class ShapeConfig:
     ``tol`` after both solvers, those vertices are filled — each gets the mean deflection of its converged
     neighbours on the mesh (rings outwards until one has some) — and the frame's shape stands, with the count in
     ``ShapeEstimate.shape_filled``; more, and the frame is ``shape_not_converged``. On a replayed three-tined fork
-    (a model whose D kinks at the tines' square ends) 36 of 150 frames were flagged for 1–20 of 1904 vertices,
-    nearly all on the tine ends' edges, at 1–50× the tolerance; a flagged frame's whole shape was the previous
-    frame's. 0 = flag every such frame."""
+    (a model whose D kinks at the tines' square ends) 36 of 150 frames were flagged for 1–20 of the mesh's 760
+    vertices, nearly all on the tine ends' edges, at 1–50× the tolerance, each frame's whole shape then the previous
+    frame's; with the fill, 3 (those with more than 7). 0 = flag every such frame."""
     marching_cubes_resolution: int = 96
     """Grid resolution of :meth:`Estimator.marching_cubes_mesh` (on request only)."""
 
@@ -854,7 +854,9 @@ class Estimator:
         method in float32, started from ``init`` (V, 3) metres (the previous frame's vertices: one or two steps
         then suffice) or from p − D(p); falls back to the model's float64 ``deformed_positions`` (step halving)
         where that does not converge (at most ``ShapeConfig.max_iter`` + ``fallback_max_iter`` iterations in all,
-        counted in ``last_shape_iterations``).
+        counted in ``last_shape_iterations``). Where at most ``ShapeConfig.max_filled`` of the vertices still fail,
+        they get their converged neighbours' mean deflection and the shape counts as converged (their number in
+        ``last_shape_filled``).
         """
         if len(self.nominal) == 0:
             empty = np.zeros((0, 3))
