@@ -139,12 +139,15 @@ class SolverConfig:
 
     method: Literal["lm", "gauss_newton", "adam"] = "lm"
     """``lm`` (robust Levenberg–Marquardt), ``gauss_newton``, or ``adam`` (the paper's baseline)."""
-    lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy", step_tolerance=0.1, cost_tolerance=0.05))
-    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with tight tolerances (step 0.1, cost 0.05
-    instead of 4 / 2: a warm-started solve that stops ~2 std short of each frame's optimum lags a moving load; on the
-    user tools' sessions, ``benchmarks/solve_variants.py``, models trained with the node term, the fork's tip error
-    over four training seeds 15.6 / 23.5 / 20.9 / 14.4 → 13.0 / 19.9 / 20.5 / 11.6 %, the blade's 4.3 → 4.2 %, for
-    2.2–2.8× the LM iterations, +50–80 % solve time) and the Cauchy loss, as its influence falls
+    lm: LMConfig = field(default_factory=lambda: LMConfig(robust="cauchy", step_tolerance=1.0, cost_tolerance=0.5))
+    """Settings of the LM / Gauss–Newton solvers: ``LMConfig``'s defaults with tighter tolerances (step 1, cost 0.5
+    instead of 4 / 2: a warm-started solve that stops ~2 std short of each frame's optimum lags a moving load). On the
+    user tools' sessions (``benchmarks/solve_variants.py``, models trained with the node term) the fork's tip error
+    over five training seeds went 15.6 / 23.5 / 20.9 / 14.4 / 17.2 → 13.7 / 21.6 / 20.9 / 12.9 / 16.7 % (0.1 / 0.05:
+    13.0 / 19.9 / 20.5 / 11.6 / 16.0 %), the blade's 4.3 → 4.2 % (either); on the built-in tools
+    (``benchmarks/estimator.py``) the filtered tip error 1.48 → 1.42 mm (0.1 / 0.05: 1.40), the solve 3.3 → 4.9 ms
+    (9.9); a replay of the built-in spatula session (``benchmarks/session.py --frames 300``) 3.10 → 2.83× real time
+    with outputs (2.48×), the same accuracy. And the Cauchy loss, as its influence falls
     off for far points (fingers, table, clutter) where Huber's stays constant. Measured with the shipped (linear-head)
     model on held-out sequences (``benchmarks/estimator_guards.py --frames 60``): with 30 % such points (``--objects
     spatula,slotted_turner,pole --outliers 0.3 --variants guarded,huber``) Cauchy took a median of 2–3 linearisations
