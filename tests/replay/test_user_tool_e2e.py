@@ -40,7 +40,7 @@ def blade_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, s
     r = runner.invoke(main, ["train", str(data), "--out", str(model), "--no-progress", "--steps", "600"])
     assert r.exit_code == 0, r.output
     # the estimator check: c solved from each validation blend's FEM surface, its deflection against the FEM's at
-    # the most displaced nodes (measured 2026-12-24: 9 %, the worst blend 20 %)
+    # the most displaced nodes (measured 2026-12-24 before the node-correspondence term: 9 %, the worst blend 20 %)
     check = re.search(r"estimator check: .* validation scenes bends their most displaced nodes (\d+) % off", r.output)
     assert check is not None, r.output
     assert int(check.group(1)) < 30, r.output
