@@ -932,15 +932,11 @@ class Estimator:
         """``defl`` (V, 3) with each ``failed`` vertex's deflection the mean of its converged mesh neighbours' (a
         filled vertex counts as converged for the next ring); None where some failed vertex has no converged
         vertex in its connected part of the mesh."""
-        if self._neighbours is None:
-            V = len(self.nominal)
-            f = np.asarray(self.faces, dtype=np.int64)
-            edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-            edges = np.concatenate([edges, edges[:, ::-1]])
-            order = np.argsort(edges[:, 0], kind="stable")
-            edges = edges[order]
-            starts = np.searchsorted(edges[:, 0], np.arange(V + 1))
-            self._neighbours = [np.unique(edges[starts[v]:starts[v + 1], 1]) for v in range(V)]
+        if self._neighbours is None:  # trimesh loads here, on the first frame that needs it, not at start-up
+            import trimesh
+
+            mesh = trimesh.Trimesh(vertices=self.nominal, faces=self.faces, process=False)
+            self._neighbours = [np.asarray(nb, dtype=np.int64) for nb in mesh.vertex_neighbors]
         out = defl.copy()
         good = np.ones(len(defl), dtype=bool)
         good[failed] = False

@@ -116,7 +116,7 @@ def _node_terms(
     for b, scene in enumerate(batch.scenes):
         nominal = nominal_nodes[scene.object_index]
         nodes = scene.surface_nodes
-        if nodes is None or len(nodes) == 0 or nominal.shape != nodes.shape:
+        if len(nodes) == 0 or nominal.shape != nodes.shape:
             continue
         pick = rng.choice(len(nodes), size=min(n, len(nodes)), replace=False)
         y[b, : len(pick)] = nodes[pick]
